@@ -1,0 +1,1 @@
+"""The ground station: Zenoh subscriber, flight log, plots, reports and exports."""

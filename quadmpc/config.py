@@ -1,0 +1,340 @@
+"""Typed configuration: dataclasses with the course's values as defaults, loaded from TOML.
+
+Every section of the TOML file maps to one dataclass below; every key to one field. Unknown
+sections or keys, wrong types and out-of-range values stop the start with a `ConfigError`
+whose message names the field (`mpc.horizon: must be >= 1, got 0`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from quadmpc.vehicle import ExternalLoads, VehicleParams
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type, or out of range."""
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Gaussian noise the plant adds to what is measured (standard deviations, per state group)."""
+
+    seed: int = 0
+    """Seed of the noise generator, so a noisy run can be repeated."""
+    rate_rad_s: float = 0.0
+    angle_rad: float = 0.0
+    velocity_m_s: float = 0.0
+    position_m: float = 0.0
+
+    def validate(self) -> None:
+        for name in ("rate_rad_s", "angle_rad", "velocity_m_s", "position_m"):
+            _require(getattr(self, name) >= 0, name, "must be >= 0", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """How the closed loop integrates the nonlinear plant."""
+
+    integrator: Literal["rk45", "rk4"] = "rk45"
+    """rk45: adaptive Dormand-Prince per control period (the course's ode45); rk4: fixed steps."""
+    physics_rate_hz: float = 250.0
+    """RK4 step rate (the sitl always uses RK4 at this rate)."""
+    rtol: float = 1e-3
+    """RK45 relative tolerance (the course's ode45 default)."""
+    atol: float = 1e-6
+    """RK45 absolute tolerance (the course's ode45 default)."""
+
+    def validate(self) -> None:
+        _require(self.physics_rate_hz > 0, "physics_rate_hz", "must be > 0", self.physics_rate_hz)
+        _require(0 < self.rtol < 1, "rtol", "must be in (0, 1)", self.rtol)
+        _require(self.atol > 0, "atol", "must be > 0", self.atol)
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """The four subsystem MPCs (course-model.md, "The report's tuning")."""
+
+    horizon: int = 40
+    q_x: tuple[float, ...] = (1.0, 1.0, 10.0, 50.0)
+    """State weights of the x subsystem (omega_y, beta, v_x, x)."""
+    q_y: tuple[float, ...] = (1.0, 1.0, 10.0, 50.0)
+    """State weights of the y subsystem (omega_x, alpha, v_y, y)."""
+    q_z: tuple[float, ...] = (1.0, 10.0)
+    """State weights of the z subsystem (v_z, z)."""
+    q_yaw: tuple[float, ...] = (1.0, 1.0)
+    """State weights of the yaw subsystem (omega_z, gamma)."""
+    r: float = 1.0
+    """Input weight, the same on every subsystem."""
+    tilt_max_rad: float = 0.035
+    """|alpha|, |beta| bound that keeps the linearisation valid (about 2 degrees)."""
+    input_x: tuple[float, float] = (-0.3, 0.3)
+    input_y: tuple[float, float] = (-0.3, 0.3)
+    input_z: tuple[float, float] = (-0.2, 0.3)
+    input_yaw: tuple[float, float] = (-0.2, 0.2)
+    soft_penalty: float = 1e4
+    """Exact-penalty weight on state-constraint slack in the soft fallback QP."""
+    eps_abs: float = 1e-6
+    """OSQP absolute tolerance."""
+    eps_rel: float = 1e-6
+    """OSQP relative tolerance."""
+    max_iter: int = 4000
+    """OSQP iteration cap per solve."""
+
+    def validate(self) -> None:
+        _require(self.horizon >= 1, "horizon", "must be >= 1", self.horizon)
+        for name, n in (("q_x", 4), ("q_y", 4), ("q_z", 2), ("q_yaw", 2)):
+            q = getattr(self, name)
+            _require(len(q) == n and all(w >= 0 for w in q), name, f"must be {n} weights >= 0", q)
+        _require(self.r > 0, "r", "must be > 0", self.r)
+        _require(0 < self.tilt_max_rad < math.pi / 2, "tilt_max_rad", "must be in (0, pi/2)", self.tilt_max_rad)
+        for name in ("input_x", "input_y", "input_z", "input_yaw"):
+            lo, hi = getattr(self, name)
+            _require(lo < 0 < hi, name, "must be (min < 0, max > 0)", (lo, hi))
+        _require(self.soft_penalty > 0, "soft_penalty", "must be > 0", self.soft_penalty)
+        _require(self.eps_abs > 0, "eps_abs", "must be > 0", self.eps_abs)
+        _require(self.eps_rel > 0, "eps_rel", "must be > 0", self.eps_rel)
+        _require(self.max_iter >= 1, "max_iter", "must be >= 1", self.max_iter)
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The disturbance estimator of the offset-free controller."""
+
+    kind: Literal["kalman", "luenberger"] = "kalman"
+    """kalman: filterpy Kalman filter; luenberger: the report's pole-placement observer."""
+    disturbance_on: tuple[str, ...] = ("z",)
+    """Subsystems that carry a constant input disturbance d in their model (any of x, y, z, yaw)."""
+    process_noise_state: float = 1e-6
+    """Kalman Q on the subsystem states (per step, in the states' units squared)."""
+    process_noise_disturbance: float = 1e-4
+    """Kalman Q on d (per step): larger tracks a changing disturbance faster."""
+    measurement_noise: float = 1e-6
+    """Kalman R on each measured state (units squared)."""
+    observer_poles: tuple[float, ...] = (0.0, 0.05, 0.1)
+    """Luenberger poles of the augmented z model (the report's choice)."""
+
+    def validate(self) -> None:
+        _require(self.kind in ("kalman", "luenberger"), "kind", "must be kalman or luenberger", self.kind)
+        for name in self.disturbance_on:
+            _require(name in ("x", "y", "z", "yaw"), "disturbance_on", "must list x, y, z or yaw",
+                     self.disturbance_on)
+        for name in ("process_noise_state", "process_noise_disturbance", "measurement_noise"):
+            _require(getattr(self, name) > 0, name, "must be > 0", getattr(self, name))
+        _require(all(abs(p) < 1 for p in self.observer_poles), "observer_poles",
+                 "must lie inside the unit circle", self.observer_poles)
+
+
+@dataclass(frozen=True)
+class NmpcSettings:
+    """The nonlinear MPC over the full model (the report's section 6)."""
+
+    horizon: int = 40
+    q_position: tuple[float, float, float] = (2.0, 2.0, 30.0)
+    q_yaw: float = 1.0
+    r: float = 4.0
+    input_penalty: Literal["deviation", "total-thrust"] = "deviation"
+    """deviation: r |u - u_s|^2; total-thrust: the authors' r (u1+u2+u3+u4)^2 (pulls z low)."""
+    sqp_iterations: int = 1
+    """SQP iterations per control step (1 = real-time iteration)."""
+
+    def validate(self) -> None:
+        _require(self.horizon >= 1, "horizon", "must be >= 1", self.horizon)
+        _require(all(w >= 0 for w in self.q_position), "q_position", "must be >= 0", self.q_position)
+        _require(self.q_yaw >= 0, "q_yaw", "must be >= 0", self.q_yaw)
+        _require(self.r > 0, "r", "must be > 0", self.r)
+        _require(self.sqp_iterations >= 1, "sqp_iterations", "must be >= 1", self.sqp_iterations)
+
+
+@dataclass(frozen=True)
+class AutopilotSettings:
+    """The flight software around the controllers."""
+
+    controller: Literal["lmpc", "offset-free", "nmpc"] = "offset-free"
+    sample_time_s: float = 0.2
+    """Ts, the control period (the course's 0.2 s)."""
+
+    def validate(self) -> None:
+        _require(self.controller in ("lmpc", "offset-free", "nmpc"), "controller",
+                 "must be lmpc, offset-free or nmpc", self.controller)
+        _require(0 < self.sample_time_s <= 1.0, "sample_time_s", "must be in (0, 1]", self.sample_time_s)
+
+
+@dataclass(frozen=True)
+class SitlSettings:
+    """The simulator process."""
+
+    physics_rate_hz: float = 250.0
+    """RK4 physics rate."""
+    state_rate_hz: float = 50.0
+    """HIL_STATE rate (simulated time)."""
+    esc_timeout_s: float = 0.5
+    """With no valid actuator message for this long (simulated time in realtime, wall time in lockstep), the motors stop."""
+    resend_timeout_s: float = 0.05
+    """Lockstep: re-send the state when no answer came within this wall time."""
+    autopilot_wait_s: float = 30.0
+    """Lockstep: give up with an error when no autopilot answered within this wall time."""
+
+    def validate(self) -> None:
+        for name in ("physics_rate_hz", "state_rate_hz", "esc_timeout_s", "resend_timeout_s", "autopilot_wait_s"):
+            _require(getattr(self, name) > 0, name, "must be > 0", getattr(self, name))
+        _require(self.state_rate_hz <= self.physics_rate_hz, "state_rate_hz",
+                 "must not exceed physics_rate_hz", self.state_rate_hz)
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """MAVLink endpoints (all loopback by default) and the home position."""
+
+    system_id: int = 1
+    sim_host: str = "127.0.0.1"
+    sim_port: int = 4560
+    gcs_host: str = "127.0.0.1"
+    gcs_port: int = 14550
+    api_host: str = "127.0.0.1"
+    api_port: int = 14540
+    home: tuple[float, float, float] = (46.5191, 6.5668, 400.0)
+    """Latitude (deg), longitude (deg), altitude AMSL (m) of the course frame's origin."""
+
+    def validate(self) -> None:
+        _require(1 <= self.system_id <= 255, "system_id", "must be in 1..255", self.system_id)
+        for name in ("sim_port", "gcs_port", "api_port"):
+            _require(0 <= getattr(self, name) <= 65535, name, "must be a UDP port", getattr(self, name))
+        lat, lon, _alt = self.home
+        _require(-90 < lat < 90 and -180 <= lon <= 180, "home", "must be a valid lat, lon, alt", self.home)
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """Telemetry transport. Defaults never leave loopback: explicit endpoints, no multicast scouting."""
+
+    mode: Literal["peer", "client"] = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+
+    def validate(self) -> None:
+        _require(self.mode in ("peer", "client"), "mode", "must be peer or client", self.mode)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; each attribute is one TOML table."""
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    disturbance: ExternalLoads = field(default_factory=ExternalLoads)
+    noise: SensorNoise = field(default_factory=SensorNoise)
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    mpc: MpcSettings = field(default_factory=MpcSettings)
+    estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    nmpc: NmpcSettings = field(default_factory=NmpcSettings)
+    autopilot: AutopilotSettings = field(default_factory=AutopilotSettings)
+    sitl: SitlSettings = field(default_factory=SitlSettings)
+    link: LinkSettings = field(default_factory=LinkSettings)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+
+    def replace(self, section: str, **changes: Any) -> Config:
+        """A copy with fields of one section changed, validated like a loaded file."""
+        current = getattr(self, section)
+        merged = {f.name: getattr(current, f.name) for f in dataclasses.fields(current)}
+        merged.update(changes)
+        return dataclasses.replace(self, **{section: build_section(type(current), merged, section)})
+
+
+def _require(ok: bool, name: str, rule: str, value: object) -> None:
+    if not ok:
+        raise ValueError(f"{name}: {rule}, got {value!r}")
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Check `value` against a field's type hint, converting only what TOML cannot express."""
+    origin = typing.get_origin(hint)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be finite, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: must be an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: must be true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: must be a string, got {value!r}")
+        return value
+    if origin is Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            raise ConfigError(f"{where}: must be one of {', '.join(map(str, allowed))}, got {value!r}")
+        return value
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: must have {len(args)} elements, got {value!r}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], where)
+    raise ConfigError(f"{where}: unsupported field type {hint!r}")
+
+
+def build_section(cls: type, table: dict[str, Any], section: str) -> Any:
+    """One section dataclass from a TOML table, type-checked and validated."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{section}: must be a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in table:
+        if key not in names:
+            raise ConfigError(f"{section}.{key}: unknown setting (known: {', '.join(sorted(names))})")
+    values = {key: _coerce(value, hints[key], f"{section}.{key}") for key, value in table.items()}
+    obj = cls(**values)
+    validate = getattr(obj, "validate", None)
+    if validate is not None:
+        try:
+            validate()
+        except ValueError as exc:
+            raise ConfigError(f"{section}.{exc}") from None
+    return obj
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """A Config from parsed TOML; absent sections and keys take the course defaults."""
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    for key in data:
+        if key not in sections:
+            raise ConfigError(f"{key}: unknown section (known: {', '.join(sections)})")
+    hints = typing.get_type_hints(Config)
+    built = {name: build_section(hints[name], data.get(name, {}), name) for name in sections}
+    return Config(**built)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """The configuration from a TOML file, or the defaults when `path` is None."""
+    if path is None:
+        return config_from_dict({})
+    try:
+        with open(path, "rb") as handle:
+            data = tomllib.load(handle)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path}: not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: not valid TOML ({exc})") from None
+    return config_from_dict(data)

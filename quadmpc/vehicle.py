@@ -1,0 +1,195 @@
+"""The course quadcopter: parameters, rotor mixing, 12-state dynamics and their Jacobians.
+
+State (course frame: world ENU, z up; body FLU; SI units), in this order::
+
+    x = [omega_x, omega_y, omega_z,   # body rates (rad/s)
+         alpha, beta, gamma,          # roll, pitch, yaw (rad); theta_dot = omega
+         v_x, v_y, v_z,               # world velocity (m/s)
+         p_x, p_y, p_z]               # world position (m)
+
+Input: the four rotor thrust commands u_i, each clipped to [u_min, u_max] before use.
+The attitude is R = Rx(alpha) Ry(beta) Rz(gamma) (body to world), so the thrust direction
+R e_z = [sin(beta), -sin(alpha) cos(beta), cos(alpha) cos(beta)] does not depend on yaw.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+N_STATES: Final = 12
+N_ROTORS: Final = 4
+
+# Index slices into the 12-state vector.
+OMEGA: Final = slice(0, 3)
+THETA: Final = slice(3, 6)
+VEL: Final = slice(6, 9)
+POS: Final = slice(9, 12)
+I_ALPHA, I_BETA, I_GAMMA = 3, 4, 5
+I_VX, I_VY, I_VZ = 6, 7, 8
+I_X, I_Y, I_Z = 9, 10, 11
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """The course vehicle (course-model.md). Every field may be overridden from TOML `[vehicle]`."""
+
+    mass_kg: float = 8.0
+    """Mass m."""
+    gravity_m_s2: float = 9.81
+    """Gravity g, along -z of the world frame."""
+    inertia_kg_m2: tuple[float, float, float] = (10.0, 10.0, 15.0)
+    """Principal moments of inertia (the inertia matrix is diagonal in the body frame)."""
+    thrust_gain: float = 28.0
+    """k_F: body thrust per unit rotor command."""
+    arm_length_m: float = 0.2
+    """L: distance from the centre of mass to each rotor."""
+    moment_gain: float = 11.0
+    """k_M: yaw moment per unit rotor command (signs alternate between rotor pairs)."""
+    rotor_min: float = 0.0
+    """Lower bound of each rotor command."""
+    rotor_max: float = 1.5
+    """Upper bound of each rotor command."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first field that is out of range."""
+        for name in ("mass_kg", "gravity_m_s2", "thrust_gain", "arm_length_m", "moment_gain"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
+        if len(self.inertia_kg_m2) != 3 or any(not np.isfinite(i) or i <= 0
+                                                for i in self.inertia_kg_m2):
+            raise ValueError(f"inertia_kg_m2: must be three positive numbers, got {self.inertia_kg_m2!r}")
+        if not (np.isfinite(self.rotor_min) and np.isfinite(self.rotor_max)) \
+                or self.rotor_min < 0 or self.rotor_max <= self.rotor_min:
+            raise ValueError(f"rotor_max: must exceed rotor_min >= 0, got [{self.rotor_min}, {self.rotor_max}]")
+
+    @property
+    def inertia(self) -> FloatArray:
+        return np.diag(np.asarray(self.inertia_kg_m2, dtype=float))
+
+    @property
+    def mixing(self) -> FloatArray:
+        """K: v = [F, M_alpha, M_beta, M_gamma] = K u (course-model.md, yaw row alternating)."""
+        kf, kfl, km = self.thrust_gain, self.thrust_gain * self.arm_length_m, self.moment_gain
+        return np.array([
+            [kf, kf, kf, kf],
+            [0.0, kfl, 0.0, -kfl],
+            [-kfl, 0.0, kfl, 0.0],
+            [km, -km, km, -km],
+        ])
+
+
+@dataclass(frozen=True)
+class ExternalLoads:
+    """What the plant adds on top of the nominal model (the controllers do not know these)."""
+
+    rotor_bias: float = 0.0
+    """Added to every rotor command before clipping (the course's bias, e.g. -0.1)."""
+    mass_change_kg: float = 0.0
+    """The plant's mass is mass_kg + mass_change_kg (a payload)."""
+    force_world_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """A constant external force in the world frame (wind), in newtons."""
+    moment_body_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """A constant external body moment (an offset centre of gravity), in newton metres."""
+
+
+NO_LOADS: Final = ExternalLoads()
+
+
+def thrust_direction(alpha: float, beta: float) -> FloatArray:
+    """R e_z for R = Rx(alpha) Ry(beta) Rz(gamma): the body z axis in world coordinates."""
+    sa, ca, sb, cb = np.sin(alpha), np.cos(alpha), np.sin(beta), np.cos(beta)
+    return np.array([sb, -sa * cb, ca * cb])
+
+
+def clip_rotors(params: VehicleParams, u: FloatArray) -> FloatArray:
+    """The model's input saturation."""
+    return np.clip(u, params.rotor_min, params.rotor_max)
+
+
+def dynamics(params: VehicleParams, x: FloatArray, u: FloatArray,
+             loads: ExternalLoads = NO_LOADS) -> FloatArray:
+    """x_dot = f(x, u) of the course model; u is clipped (after adding the bias) inside."""
+    u_applied = clip_rotors(params, np.asarray(u, dtype=float) + loads.rotor_bias)
+    wrench = params.mixing @ u_applied
+    thrust, moments = wrench[0], wrench[1:] + np.asarray(loads.moment_body_nm)
+    inertia = np.asarray(params.inertia_kg_m2, dtype=float)
+    omega = x[OMEGA]
+    mass = params.mass_kg + loads.mass_change_kg
+    x_dot = np.empty(N_STATES)
+    x_dot[OMEGA] = (moments - np.cross(omega, inertia * omega)) / inertia
+    x_dot[THETA] = omega
+    accel = thrust * thrust_direction(x[I_ALPHA], x[I_BETA]) + np.asarray(loads.force_world_n)
+    accel[2] -= mass * params.gravity_m_s2
+    x_dot[VEL] = accel / mass
+    x_dot[POS] = x[VEL]
+    return x_dot
+
+
+def _skew(w: FloatArray) -> FloatArray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def jacobians(params: VehicleParams, x: FloatArray, u: FloatArray,
+              loads: ExternalLoads = NO_LOADS) -> tuple[FloatArray, FloatArray]:
+    """Analytic (df/dx, df/du) at (x, u). A clipped rotor has zero input sensitivity."""
+    u_raw = np.asarray(u, dtype=float) + loads.rotor_bias
+    u_applied = clip_rotors(params, u_raw)
+    active = ((u_raw > params.rotor_min) & (u_raw < params.rotor_max)).astype(float)
+    mixing = params.mixing
+    thrust = mixing[0] @ u_applied
+    inertia_diag = np.asarray(params.inertia_kg_m2, dtype=float)
+    inertia = np.diag(inertia_diag)
+    omega = x[OMEGA]
+    mass = params.mass_kg + loads.mass_change_kg
+    a, b = x[I_ALPHA], x[I_BETA]
+    sa, ca, sb, cb = np.sin(a), np.cos(a), np.sin(b), np.cos(b)
+
+    dfdx = np.zeros((N_STATES, N_STATES))
+    # d/dw of -(w x I w) = -([w]x I - [I w]x)
+    dfdx[OMEGA, OMEGA] = -(_skew(omega) @ inertia - _skew(inertia @ omega)) / inertia_diag[:, None]
+    dfdx[THETA, OMEGA] = np.eye(3)
+    d_dir_d_alpha = np.array([0.0, -ca * cb, -sa * cb])
+    d_dir_d_beta = np.array([cb, sa * sb, -ca * sb])
+    dfdx[VEL, I_ALPHA] = thrust * d_dir_d_alpha / mass
+    dfdx[VEL, I_BETA] = thrust * d_dir_d_beta / mass
+    dfdx[POS, VEL] = np.eye(3)
+
+    dfdu = np.zeros((N_STATES, N_ROTORS))
+    dfdu[OMEGA, :] = mixing[1:] / inertia_diag[:, None]
+    dfdu[VEL, :] = np.outer(np.array([sb, -sa * cb, ca * cb]), mixing[0]) / mass
+    return dfdx, dfdu * active[None, :]
+
+
+def hover_trim(params: VehicleParams) -> FloatArray:
+    """The rotor commands that hold x = 0 still, found by solving f(0, u) = 0.
+
+    Solved rather than typed in so that a changed mass, gain or arm moves it. For the course
+    vehicle it is m g / (4 k_F) = 0.70071 on every rotor.
+    """
+    x0 = np.zeros(N_STATES)
+    guess = np.full(N_ROTORS, 0.5 * (params.rotor_min + params.rotor_max))
+
+    def residual(u: FloatArray) -> FloatArray:
+        # Unclipped, so the root is not hidden by the saturation's flat region.
+        wrench = params.mixing @ u
+        x_dot = np.empty(N_STATES)
+        x_dot[OMEGA] = wrench[1:] / np.asarray(params.inertia_kg_m2)
+        x_dot[VEL] = (wrench[0] * thrust_direction(0.0, 0.0)
+                      - np.array([0.0, 0.0, params.mass_kg * params.gravity_m_s2])) / params.mass_kg
+        return np.concatenate([x_dot[OMEGA], x_dot[VEL][2:]])
+
+    solution = scipy.optimize.root(residual, guess, tol=1e-14)
+    if not solution.success:
+        raise ValueError(f"no hover trim for these vehicle parameters: {solution.message}")
+    u_s = np.asarray(solution.x, dtype=float)
+    if np.any(u_s < params.rotor_min) or np.any(u_s > params.rotor_max):
+        raise ValueError(f"hover needs rotor commands {u_s} outside [{params.rotor_min}, {params.rotor_max}]")
+    return u_s

@@ -1,0 +1,1 @@
+"""The simulated world: vehicle physics, integrators, disturbances, sensor noise, the HIL link."""
