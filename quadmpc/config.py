@@ -326,15 +326,19 @@ def config_from_dict(data: dict[str, Any]) -> Config:
     return Config(**built)
 
 
-def load_config(path: str | Path | None) -> Config:
-    """The configuration from a TOML file, or the defaults when `path` is None."""
+def load_config_table(path: str | Path | None) -> dict[str, Any]:
+    """The parsed TOML of a configuration file (an empty table when `path` is None)."""
     if path is None:
-        return config_from_dict({})
+        return {}
     try:
         with open(path, "rb") as handle:
-            data = tomllib.load(handle)
+            return tomllib.load(handle)
     except FileNotFoundError:
         raise ConfigError(f"config file {path}: not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path}: not valid TOML ({exc})") from None
-    return config_from_dict(data)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """The configuration from a TOML file, or the defaults when `path` is None."""
+    return config_from_dict(load_config_table(path))

@@ -1,0 +1,72 @@
+"""The flight summary of ARCHITECTURE.md, computed from a FlightRecord alone.
+
+Errors are truth minus reference at the control instants; "final" is the last control instant.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from quadmpc.flight_record import FlightRecord
+from quadmpc.vehicle import I_ALPHA, I_BETA, I_GAMMA, I_X, I_Z, FloatArray
+
+AXES = ("x", "y", "z")
+
+
+def wrap_angle(angle_rad: FloatArray | float) -> FloatArray:
+    """Angles wrapped to (-pi, pi]."""
+    wrapped = np.mod(np.asarray(angle_rad, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
+    return np.where(wrapped == -np.pi, np.pi, wrapped)
+
+
+def position_error_m(record: FlightRecord) -> FloatArray:
+    """(K, 3) truth minus reference."""
+    return record.state[:, I_X:I_Z + 1] - record.reference[:, :3]
+
+
+def yaw_error_rad(record: FlightRecord) -> FloatArray:
+    return wrap_angle(record.state[:, I_GAMMA] - record.reference[:, 3])
+
+
+def _round(value: float) -> float:
+    return float(value) if math.isfinite(value) else float("nan")
+
+
+def summary(record: FlightRecord, tilt_max_rad: float = 0.035) -> dict[str, Any]:
+    """The summary object printed by `fly --json` and `simulate --json`, and by `report --json`."""
+    record.check()
+    err = position_error_m(record)
+    solve_ms = np.asarray(record.solve_time_s, dtype=float) * 1e3
+    rms = np.sqrt(np.mean(err ** 2, axis=0)) if record.n_steps else np.full(3, np.nan)
+    final = err[-1] if record.n_steps else np.full(3, np.nan)
+    tilt = np.abs(record.state[:, [I_ALPHA, I_BETA]])
+    z_below_reference = record.reference[:, 2] - record.state[:, I_Z]
+    wall = record.wall_time_s
+    out: dict[str, Any] = {
+        "controller": record.controller,
+        "scenario": record.scenario,
+        "clock": record.clock,
+        "duration_s": _round(record.duration_s),
+        "steps": record.n_steps,
+        "rms_error_m": {a: _round(v) for a, v in zip(AXES, rms)},
+        "max_abs_error_m": {a: _round(v) for a, v in zip(AXES, np.max(np.abs(err), axis=0))},
+        "final_error_m": {a: _round(v) for a, v in zip(AXES, final)},
+        "rms_position_error_m": _round(float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))),
+        "final_yaw_error_rad": _round(float(yaw_error_rad(record)[-1])),
+        "max_abs_roll_rad": _round(float(np.max(np.abs(wrap_angle(record.state[:, I_ALPHA]))))),
+        "max_abs_pitch_rad": _round(float(np.max(np.abs(wrap_angle(record.state[:, I_BETA]))))),
+        "max_tilt_violation_rad": _round(float(max(0.0, np.max(tilt) - tilt_max_rad))),
+        "max_z_drop_m": _round(float(max(0.0, np.max(z_below_reference)))),
+        "min_rotor": _round(float(np.min(record.rotor_command))),
+        "max_rotor": _round(float(np.max(record.rotor_command))),
+        "solve_ms": {"p50": _round(float(np.percentile(solve_ms, 50))),
+                     "p99": _round(float(np.percentile(solve_ms, 99))),
+                     "max": _round(float(np.max(solve_ms)))},
+        "fallbacks": int(sum(1 for s in record.status if s != "optimal")),
+        "real_time_factor": _round(record.duration_s / wall) if wall and wall > 0 else float("nan"),
+        "log": record.log,
+    }
+    return out
