@@ -144,13 +144,58 @@ class NmpcSettings:
     """deviation: r |u - u_s|^2; total-thrust: the authors' r (u1+u2+u3+u4)^2 (pulls z low)."""
     sqp_iterations: int = 1
     """SQP iterations per control step (1 = real-time iteration)."""
+    max_sqp_iterations: int = 4
+    """More iterations while the input step |du|_inf exceeds sqp_step_tolerance (transients)."""
+    sqp_step_tolerance: float = 0.02
+    """|du|_inf (rotor command units) below which an iteration counts as converged."""
+    cold_start_iterations: int = 30
+    """Iterations allowed on the first step (no previous solution to shift)."""
+    cold_start_turn_s: float = 4.0
+    """The cold-start guess turns roll and pitch to upright (nearest 2 pi multiple) over this time."""
+    rk4_substeps: int = 1
+    """RK4 steps per Ts in the prediction model (1 = the report's RK4 over Ts)."""
+    regularisation: float = 1e-4
+    """Levenberg-Marquardt weight on |dz|^2 added to the Gauss-Newton Hessian (keeps P positive definite)."""
+    yaw_wrap: Literal["nearest", "none"] = "nearest"
+    """nearest: aim at the copy of the yaw reference (mod 2 pi) nearest the measured yaw; none: as given."""
+    divergence_bound: float = 1e4
+    """An iterate with any predicted state beyond this (SI units) counts as diverged."""
+    divergence_growth: float = 10.0
+    """Within one control step, an input step growing by this factor counts as diverging."""
+    max_shifted_steps: int = 10
+    """Consecutive failed steps flown on the previous solution shifted before the hover thrust."""
+    eps_abs: float = 1e-4
+    """OSQP absolute tolerance."""
+    eps_rel: float = 1e-4
+    """OSQP relative tolerance."""
+    max_iter: int = 400
+    """OSQP iteration cap per QP."""
+    check_termination: int = 10
+    """OSQP checks convergence every this many iterations."""
 
     def validate(self) -> None:
         _require(self.horizon >= 1, "horizon", "must be >= 1", self.horizon)
         _require(all(w >= 0 for w in self.q_position), "q_position", "must be >= 0", self.q_position)
         _require(self.q_yaw >= 0, "q_yaw", "must be >= 0", self.q_yaw)
         _require(self.r > 0, "r", "must be > 0", self.r)
+        _require(self.input_penalty in ("deviation", "total-thrust"), "input_penalty",
+                 "must be deviation or total-thrust", self.input_penalty)
         _require(self.sqp_iterations >= 1, "sqp_iterations", "must be >= 1", self.sqp_iterations)
+        _require(self.max_sqp_iterations >= 1, "max_sqp_iterations", "must be >= 1", self.max_sqp_iterations)
+        _require(self.sqp_step_tolerance >= 0, "sqp_step_tolerance", "must be >= 0", self.sqp_step_tolerance)
+        _require(self.cold_start_iterations >= 1, "cold_start_iterations", "must be >= 1",
+                 self.cold_start_iterations)
+        _require(self.cold_start_turn_s > 0, "cold_start_turn_s", "must be > 0", self.cold_start_turn_s)
+        _require(self.rk4_substeps >= 1, "rk4_substeps", "must be >= 1", self.rk4_substeps)
+        _require(self.regularisation > 0, "regularisation", "must be > 0", self.regularisation)
+        _require(self.yaw_wrap in ("nearest", "none"), "yaw_wrap", "must be nearest or none", self.yaw_wrap)
+        _require(self.divergence_bound > 0, "divergence_bound", "must be > 0", self.divergence_bound)
+        _require(self.divergence_growth > 1, "divergence_growth", "must be > 1", self.divergence_growth)
+        _require(self.max_shifted_steps >= 0, "max_shifted_steps", "must be >= 0", self.max_shifted_steps)
+        _require(self.eps_abs > 0, "eps_abs", "must be > 0", self.eps_abs)
+        _require(self.eps_rel > 0, "eps_rel", "must be > 0", self.eps_rel)
+        _require(self.max_iter >= 1, "max_iter", "must be >= 1", self.max_iter)
+        _require(self.check_termination >= 0, "check_termination", "must be >= 0", self.check_termination)
 
 
 @dataclass(frozen=True)

@@ -117,11 +117,19 @@ def decompose(params: VehicleParams, sample_time_s: float = 0.2) -> dict[Subsyst
     return {name: subsystem(model, SUBSYSTEM_SPECS[name], sample_time_s) for name in SUBSYSTEMS}
 
 
-def merge_inputs(u_s: FloatArray, v: dict[SubsystemName, float]) -> FloatArray:
-    """Rotor commands from the four subsystem inputs: u = u_s + sum_k t_k v_k."""
+def merge_inputs(u_s: FloatArray, v: dict[SubsystemName, float],
+                 rotor_bounds: tuple[float, float] | None = None) -> FloatArray:
+    """Rotor commands from the four subsystem inputs: u = u_s + sum_k t_k v_k.
+
+    With `rotor_bounds` the result is clipped to them. The course's input boxes keep every rotor
+    inside [0, 1.5] except at the corners where three subsystems push the same rotor up at once:
+    u_s + 0.3 + 0.3 + 0.2 = 1.5007, so a controller passes the bounds to stay exactly inside.
+    """
     u = np.array(u_s, dtype=float, copy=True)
     for name, value in v.items():
         u += np.asarray(SUBSYSTEM_SPECS[name].rotor_combination) * float(value)
+    if rotor_bounds is not None:
+        u = np.clip(u, rotor_bounds[0], rotor_bounds[1])
     return u
 
 
