@@ -1,0 +1,592 @@
+"""Frames and units: the course frame to and from MAVLink's, in one place.
+
+The course (quadmpc/vehicle.py) works in a world frame taken as ENU (x east, y north, z up) and
+a body frame taken as FLU (x forward, y left, z up), REP 103 style. Its attitude is the rotation
+matrix ``R_c = Rx(alpha) Ry(beta) Rz(gamma)`` (that product order, which is *not* a ZYX Euler
+sequence), taking body FLU vectors to world ENU.
+
+MAVLink uses NED for the earth frame, FRD for the body frame and ZYX Euler angles
+(``R_nb = Rz(yaw) Ry(pitch) Rx(roll)``, body FRD to NED). The two are linked by the fixed
+rotations ``ENU -> NED`` (swap x and y, negate z) and ``FLU -> FRD`` (negate y and z)::
+
+    R_nb = ENU_TO_NED @ R_c @ FLU_TO_FRD.T
+
+Attitudes are always converted through this rotation matrix and then re-extracted in the target
+convention; angles are never mapped one by one (that is only right at special attitudes).
+
+Consequences worth knowing (each pinned by a test):
+
+* course yaw 0 (body x facing east) is NED yaw +pi/2; course yaw +pi/2 (facing north) is NED yaw 0;
+  in general, level, NED yaw = pi/2 - course yaw;
+* a positive course roll (about x forward, lifts the left side) is a positive NED roll (about x
+  forward in FRD, which lowers the right side: the same physical motion);
+* a positive course pitch (about y left: the nose goes down, thrust tilts forward) is a
+  *negative* NED pitch (NED pitch is nose up positive).
+
+Geodetic: the local course frame is a local tangent plane (ENU) at a home point on the WGS84
+ellipsoid, reached through Earth-centred Earth-fixed (ECEF) coordinates in float64. The home
+altitude and every altitude here are WGS84 *ellipsoidal* heights; MAVLink's ``alt`` fields say
+"AMSL", and this project takes the two as equal (no geoid model: the geoid undulation is a
+constant offset of tens of metres that neither the simulator nor the autopilot can observe,
+as both sides use this module).
+
+Units: metres, radians, seconds, unless a name says otherwise (``_deg``, ``_mm``, ``_cm_s``, ``_mg``).
+All functions are pure and work in float64.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields as dataclass_fields
+from typing import Any, Final, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from quadmpc.vehicle import N_STATES, OMEGA, POS, THETA, VEL
+
+FloatArray = NDArray[np.float64]
+
+# --------------------------------------------------------------------------------------------
+# Fixed rotations
+# --------------------------------------------------------------------------------------------
+
+ENU_TO_NED: Final = np.array([[0.0, 1.0, 0.0],
+                              [1.0, 0.0, 0.0],
+                              [0.0, 0.0, -1.0]])
+"""v_ned = ENU_TO_NED @ v_enu (north = y_enu, east = x_enu, down = -z_enu). Its own inverse."""
+
+FLU_TO_FRD: Final = np.diag([1.0, -1.0, -1.0])
+"""v_frd = FLU_TO_FRD @ v_flu (a half turn about the forward axis). Its own inverse."""
+
+_GIMBAL_LOCK_COS: Final = 1e-10
+"""Below this |cos(pitch)| the roll angle is undetermined and set to 0 (yaw takes the rest)."""
+
+
+def ned_from_enu(vector_enu: ArrayLike) -> FloatArray:
+    """A world position or velocity (shape (..., 3)), ENU -> NED; units unchanged."""
+    v = np.asarray(vector_enu, dtype=np.float64)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def enu_from_ned(vector_ned: ArrayLike) -> FloatArray:
+    """A world position or velocity (shape (..., 3)), NED -> ENU; units unchanged."""
+    v = np.asarray(vector_ned, dtype=np.float64)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def frd_from_flu(vector_flu: ArrayLike) -> FloatArray:
+    """A body vector (shape (..., 3)), FLU -> FRD; units unchanged."""
+    v = np.asarray(vector_flu, dtype=np.float64)
+    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+
+
+def flu_from_frd(vector_frd: ArrayLike) -> FloatArray:
+    """A body vector (shape (..., 3)), FRD -> FLU; units unchanged."""
+    return frd_from_flu(vector_frd)
+
+
+def frd_rates_from_course_omega(omega_flu_rad_s: ArrayLike) -> FloatArray:
+    """The course's body rates omega (FLU, rad/s) as MAVLink (rollspeed, pitchspeed, yawspeed) (FRD, rad/s).
+
+    The course also integrates omega directly as its angle rates (theta_dot = omega); that is the
+    course's model, not a kinematic identity, and it is not used here: omega is a body rate.
+    """
+    return frd_from_flu(omega_flu_rad_s)
+
+
+def course_omega_from_frd_rates(rates_frd_rad_s: ArrayLike) -> FloatArray:
+    """MAVLink (rollspeed, pitchspeed, yawspeed) (FRD, rad/s) as the course's omega (FLU, rad/s)."""
+    return flu_from_frd(rates_frd_rad_s)
+
+
+# --------------------------------------------------------------------------------------------
+# Angles and rotation matrices
+# --------------------------------------------------------------------------------------------
+
+def wrap_angle(angle_rad: ArrayLike) -> FloatArray:
+    """The same angle in (-pi, pi] (pi stays pi, -pi becomes pi)."""
+    a = np.asarray(angle_rad, dtype=np.float64)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def _rot_x(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _angles3(theta: ArrayLike, what: str) -> tuple[float, float, float]:
+    t = np.asarray(theta, dtype=np.float64)
+    if t.shape != (3,):
+        raise ValueError(f"{what}: expected 3 angles, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{what}: angles must be finite, got {t}")
+    return float(t[0]), float(t[1]), float(t[2])
+
+
+def _rotation3(rotation: ArrayLike) -> FloatArray:
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        raise ValueError(f"rotation: expected a finite 3x3 matrix, got shape {r.shape}")
+    return r
+
+
+def rotation_from_course_attitude(theta_rad: ArrayLike) -> FloatArray:
+    """R_c = Rx(alpha) Ry(beta) Rz(gamma): body FLU -> world ENU, for theta = (alpha, beta, gamma) in rad."""
+    alpha, beta, gamma = _angles3(theta_rad, "course attitude")
+    return _rot_x(alpha) @ _rot_y(beta) @ _rot_z(gamma)
+
+
+def course_attitude_from_rotation(rotation_enu_flu: ArrayLike) -> FloatArray:
+    """(alpha, beta, gamma) in rad with R = Rx(alpha) Ry(beta) Rz(gamma), beta in [-pi/2, pi/2].
+
+    alpha and gamma are wrapped to (-pi, pi]. At gimbal lock (beta = +-pi/2) alpha is set to 0
+    and gamma carries the whole remaining rotation. Near it, gamma is computed from alpha so that
+    the angles reproduce the matrix even when alpha alone is poorly conditioned.
+    """
+    r = _rotation3(rotation_enu_flu)
+    # Expanded: R[0] = [cb cg, -cb sg, sb]; R[1, 2] = -sa cb; R[2, 2] = ca cb.
+    cos_beta = math.hypot(r[0, 0], r[0, 1])
+    beta = math.atan2(r[0, 2], cos_beta)
+    alpha = 0.0 if cos_beta < _GIMBAL_LOCK_COS else math.atan2(-r[1, 2], r[2, 2])
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    # Rx(alpha)^T R = Ry(beta) Rz(gamma), whose row 1 is [sg, cg, 0].
+    gamma = math.atan2(ca * r[1, 0] + sa * r[2, 0], ca * r[1, 1] + sa * r[2, 1])
+    return wrap_angle(np.array([alpha, beta, gamma]))
+
+
+def rotation_from_ned_euler(euler_rad: ArrayLike) -> FloatArray:
+    """R_nb = Rz(yaw) Ry(pitch) Rx(roll): body FRD -> NED, for euler = (roll, pitch, yaw) in rad."""
+    roll, pitch, yaw = _angles3(euler_rad, "NED Euler angles")
+    return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+
+
+def ned_euler_from_rotation(rotation_ned_frd: ArrayLike) -> FloatArray:
+    """ZYX Euler (roll, pitch, yaw) in rad of R_nb = Rz(yaw) Ry(pitch) Rx(roll), pitch in [-pi/2, pi/2].
+
+    roll and yaw are wrapped to (-pi, pi]. At gimbal lock (pitch = +-pi/2) roll is set to 0 and
+    yaw carries the rest (PX4's convention); near it, yaw is computed from roll so that the angles
+    reproduce the matrix.
+    """
+    r = _rotation3(rotation_ned_frd)
+    # Expanded: R[2] = [-sp, cp sr, cp cr]; R[0, 0] = cy cp; R[1, 0] = sy cp.
+    cos_pitch = math.hypot(r[2, 1], r[2, 2])
+    pitch = math.atan2(-r[2, 0], cos_pitch)
+    roll = 0.0 if cos_pitch < _GIMBAL_LOCK_COS else math.atan2(r[2, 1], r[2, 2])
+    cr, sr = math.cos(roll), math.sin(roll)
+    # R Rx(roll)^T = Rz(yaw) Ry(pitch), whose column 1 is [-sy, cy, 0].
+    yaw = math.atan2(sr * r[0, 2] - cr * r[0, 1], cr * r[1, 1] - sr * r[1, 2])
+    return wrap_angle(np.array([roll, pitch, yaw]))
+
+
+def ned_rotation_from_course_rotation(rotation_enu_flu: ArrayLike) -> FloatArray:
+    """R_nb (body FRD -> NED) from the course's R_c (body FLU -> world ENU)."""
+    return ENU_TO_NED @ _rotation3(rotation_enu_flu) @ FLU_TO_FRD.T
+
+
+def course_rotation_from_ned_rotation(rotation_ned_frd: ArrayLike) -> FloatArray:
+    """The course's R_c (body FLU -> world ENU) from R_nb (body FRD -> NED)."""
+    return ENU_TO_NED.T @ _rotation3(rotation_ned_frd) @ FLU_TO_FRD
+
+
+def ned_euler_from_course_attitude(theta_rad: ArrayLike) -> FloatArray:
+    """MAVLink (roll, pitch, yaw) in rad (ZYX, FRD -> NED) of the course attitude (alpha, beta, gamma)."""
+    return ned_euler_from_rotation(
+        ned_rotation_from_course_rotation(rotation_from_course_attitude(theta_rad)))
+
+
+def course_attitude_from_ned_euler(euler_rad: ArrayLike) -> FloatArray:
+    """The course attitude (alpha, beta, gamma) in rad of MAVLink (roll, pitch, yaw) in rad.
+
+    The result is the representative with beta in [-pi/2, pi/2] and alpha, gamma in (-pi, pi];
+    a caller that integrates angles past pi (the course's theta_dot = omega) must unwrap.
+    """
+    return course_attitude_from_rotation(
+        course_rotation_from_ned_rotation(rotation_from_ned_euler(euler_rad)))
+
+
+# --------------------------------------------------------------------------------------------
+# Quaternions (w, x, y, z), Hamilton convention, body FRD -> NED as HIL_STATE_QUATERNION and ODOMETRY
+# --------------------------------------------------------------------------------------------
+
+def quaternion_from_rotation(rotation: ArrayLike) -> FloatArray:
+    """Unit quaternion (w, x, y, z) with w >= 0 of a rotation matrix (Shepperd's method)."""
+    r = _rotation3(rotation)
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    # Pick the largest of 4w^2, 4x^2, 4y^2, 4z^2 as divisor for numerical safety.
+    candidates = (trace, r[0, 0], r[1, 1], r[2, 2])
+    k = int(np.argmax(candidates))
+    if k == 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    elif k == 1:
+        s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
+        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
+    elif k == 2:
+        s = 2.0 * math.sqrt(max(1.0 + r[1, 1] - r[0, 0] - r[2, 2], 0.0))
+        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + r[2, 2] - r[0, 0] - r[1, 1], 0.0))
+        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0.0 else q
+
+
+def rotation_from_quaternion(quaternion_wxyz: ArrayLike) -> FloatArray:
+    """Rotation matrix of a quaternion (w, x, y, z); it is normalised first (must be non-zero)."""
+    q = np.asarray(quaternion_wxyz, dtype=np.float64)
+    norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f"quaternion: expected 4 finite numbers with non-zero norm, got {q}")
+    w, x, y, z = q / norm
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def ned_quaternion_from_course_attitude(theta_rad: ArrayLike) -> FloatArray:
+    """Quaternion (w, x, y, z), w >= 0, body FRD -> NED, of the course attitude (alpha, beta, gamma)."""
+    return quaternion_from_rotation(
+        ned_rotation_from_course_rotation(rotation_from_course_attitude(theta_rad)))
+
+
+def course_attitude_from_ned_quaternion(quaternion_wxyz: ArrayLike) -> FloatArray:
+    """The course attitude (alpha, beta, gamma) in rad of a body FRD -> NED quaternion (w, x, y, z)."""
+    return course_attitude_from_rotation(
+        course_rotation_from_ned_rotation(rotation_from_quaternion(quaternion_wxyz)))
+
+
+# --------------------------------------------------------------------------------------------
+# Geodetic (WGS84) <-> local ENU tangent plane
+# --------------------------------------------------------------------------------------------
+
+WGS84_A_M: Final = 6378137.0
+"""WGS84 semi-major axis (m)."""
+WGS84_F: Final = 1.0 / 298.257223563
+"""WGS84 flattening."""
+WGS84_B_M: Final = WGS84_A_M * (1.0 - WGS84_F)
+"""WGS84 semi-minor axis (m), 6356752.314245..."""
+WGS84_E2: Final = WGS84_F * (2.0 - WGS84_F)
+"""First eccentricity squared."""
+
+
+class HomePosition(NamedTuple):
+    """The origin of the course frame: latitude and longitude (deg, WGS84) and altitude (m).
+
+    The altitude is a WGS84 ellipsoidal height, used as MAVLink's "AMSL" (see the module doc).
+    A plain (lat, lon, alt) tuple, as config.LinkSettings.home holds, is accepted wherever a
+    HomePosition is.
+    """
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+DEFAULT_HOME: Final = HomePosition(46.5191, 6.5668, 400.0)
+"""ARCHITECTURE.md's default for `--home`."""
+
+
+def parse_home(text: str) -> HomePosition:
+    """A HomePosition from `--home LAT,LON,ALT_M` text; ValueError with the reason if it is not one."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise ValueError(f"--home: expected LAT,LON,ALT_M, got {text!r}")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--home: expected three numbers LAT,LON,ALT_M, got {text!r}") from None
+    return _checked_home((lat, lon, alt))
+
+
+def _checked_home(home: HomePosition | tuple[float, float, float]) -> HomePosition:
+    lat, lon, alt = (float(v) for v in home)
+    if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+        raise ValueError(f"home: must be finite, got {tuple(home)}")
+    # At a pole east and north are undefined, so the tangent plane would be too.
+    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0):
+        raise ValueError(f"home: latitude must be in (-90, 90) and longitude in [-180, 180], got {tuple(home)}")
+    return HomePosition(lat, lon, alt)
+
+
+def ecef_from_geodetic(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> FloatArray:
+    """WGS84 ECEF (x, y, z) in m, shape (..., 3), of geodetic latitude, longitude (deg) and ellipsoidal height (m)."""
+    lat = np.radians(np.asarray(lat_deg, dtype=np.float64))
+    lon = np.radians(np.asarray(lon_deg, dtype=np.float64))
+    h = np.asarray(alt_m, dtype=np.float64)
+    sin_lat, cos_lat = np.sin(lat), np.cos(lat)
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * sin_lat * sin_lat)  # prime vertical radius
+    return np.stack([(n + h) * cos_lat * np.cos(lon),
+                     (n + h) * cos_lat * np.sin(lon),
+                     (n * (1.0 - WGS84_E2) + h) * sin_lat], axis=-1)
+
+
+def geodetic_from_ecef(ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(lat_deg, lon_deg, alt_m) of WGS84 ECEF points (..., 3) in m.
+
+    Closed form (Heikkinen 1982, as given by Zhu 1993), then two passes of the fixed point
+    tan(lat) = z (N + h) / (p (N (1 - e^2) + h)) with h taken along the normal, which polish the
+    last bits (tested: 11 um in latitude and 1 um in height from -10 km to 500 km).
+    Not defined at the Earth's centre.
+    """
+    xyz = np.asarray(ecef_m, dtype=np.float64)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    a, b, e2 = WGS84_A_M, WGS84_B_M, WGS84_E2
+    ep2 = (a * a - b * b) / (b * b)
+    p = np.hypot(x, y)
+    f = 54.0 * b * b * z * z
+    g = p * p + (1.0 - e2) * z * z - e2 * (a * a - b * b)
+    c = e2 * e2 * f * p * p / (g * g * g)
+    s = np.cbrt(1.0 + c + np.sqrt(c * c + 2.0 * c))
+    k = s + 1.0 + 1.0 / s
+    pp = f / (3.0 * k * k * g * g)
+    q = np.sqrt(1.0 + 2.0 * e2 * e2 * pp)
+    r0 = (-pp * e2 * p / (1.0 + q)
+          + np.sqrt(np.maximum(0.5 * a * a * (1.0 + 1.0 / q) - pp * (1.0 - e2) * z * z / (q * (1.0 + q))
+                               - 0.5 * pp * p * p, 0.0)))
+    u = np.hypot(p - e2 * r0, z)
+    v = np.sqrt((p - e2 * r0) ** 2 + (1.0 - e2) * z * z)
+    z0 = b * b * z / (a * v)
+    lat = np.arctan2(z + ep2 * z0, p)
+    h = u * (1.0 - b * b / (a * v))
+    # Refine: for the current latitude, the height and the latitude consistent with (p, z).
+    for _ in range(2):
+        sin_lat, cos_lat = np.sin(lat), np.cos(lat)
+        n = a / np.sqrt(1.0 - e2 * sin_lat * sin_lat)
+        # Height along the normal, stable at every latitude (projection on the normal direction).
+        h = p * cos_lat + z * sin_lat - a * a / n
+        lat = np.arctan2(z * (n + h), p * (n * (1.0 - e2) + h))
+    sin_lat, cos_lat = np.sin(lat), np.cos(lat)
+    n = a / np.sqrt(1.0 - e2 * sin_lat * sin_lat)
+    h = p * cos_lat + z * sin_lat - a * a / n
+    lon = np.arctan2(y, x)
+    return np.degrees(lat), np.degrees(lon), h
+
+
+def _enu_basis(home: HomePosition) -> FloatArray:
+    """Rows: the east, north and up unit vectors of the tangent plane at home, in ECEF."""
+    lat, lon = math.radians(home.lat_deg), math.radians(home.lon_deg)
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return np.array([[-so, co, 0.0],
+                     [-sl * co, -sl * so, cl],
+                     [cl * co, cl * so, sl]])
+
+
+def geodetic_from_local_enu(position_enu_m: ArrayLike,
+                            home: HomePosition | tuple[float, float, float] = DEFAULT_HOME,
+                            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(lat_deg, lon_deg, alt_m) of course-frame positions (..., 3) (ENU, m, origin at home).
+
+    The course frame is the tangent plane at home: "up" is the ellipsoid normal there, so a point
+    10 km east at z = 0 is about 7.8 m above the ellipsoid. Altitudes are ellipsoidal heights.
+    """
+    h0 = _checked_home(home)
+    enu = np.asarray(position_enu_m, dtype=np.float64)
+    if enu.shape[-1:] != (3,):
+        raise ValueError(f"position_enu_m: expected shape (..., 3), got {enu.shape}")
+    origin = ecef_from_geodetic(h0.lat_deg, h0.lon_deg, h0.alt_m)
+    return geodetic_from_ecef(origin + enu @ _enu_basis(h0))
+
+
+def local_enu_from_geodetic(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike,
+                            home: HomePosition | tuple[float, float, float] = DEFAULT_HOME,
+                            ) -> FloatArray:
+    """Course-frame position(s) (..., 3) (ENU, m, origin at home) of latitude, longitude (deg), altitude (m)."""
+    h0 = _checked_home(home)
+    origin = ecef_from_geodetic(h0.lat_deg, h0.lon_deg, h0.alt_m)
+    # Subtract before rotating so the small difference is formed at full precision.
+    return (ecef_from_geodetic(lat_deg, lon_deg, alt_m) - origin) @ _enu_basis(h0).T
+
+
+# --------------------------------------------------------------------------------------------
+# HIL_STATE (#90) wire fields
+# --------------------------------------------------------------------------------------------
+
+STANDARD_GRAVITY_M_S2: Final = 9.80665
+"""1 G for the mG unit of MAVLink's acceleration fields (1 mG = 9.80665e-3 m/s^2)."""
+
+INT16_RANGE: Final = (-(2 ** 15), 2 ** 15 - 1)
+INT32_RANGE: Final = (-(2 ** 31), 2 ** 31 - 1)
+UINT64_MAX: Final = 2 ** 64 - 1
+
+_INT_FIELD_RANGES: Final = {
+    "lat": INT32_RANGE, "lon": INT32_RANGE, "alt": INT32_RANGE,
+    "vx": INT16_RANGE, "vy": INT16_RANGE, "vz": INT16_RANGE,
+    "xacc": INT16_RANGE, "yacc": INT16_RANGE, "zacc": INT16_RANGE,
+}
+
+
+@dataclass(frozen=True)
+class HilStateFields:
+    """The fields of MAVLink HIL_STATE (#90), in the standard's units and integer types.
+
+    Build one from the truth with `hil_state_from_truth`, from a received pymavlink message with
+    `from_message`, and send it with ``mav.hil_state_send(**fields.as_kwargs())``.
+    Integer fields are checked against their wire ranges on construction.
+    """
+
+    time_usec: int
+    """Simulated time (us), uint64."""
+    roll: float
+    """ZYX Euler roll (rad), body FRD -> NED."""
+    pitch: float
+    """ZYX Euler pitch (rad)."""
+    yaw: float
+    """ZYX Euler yaw (rad), 0 = facing north, pi/2 = facing east."""
+    rollspeed: float
+    """Body rate about FRD x (rad/s)."""
+    pitchspeed: float
+    """Body rate about FRD y (rad/s)."""
+    yawspeed: float
+    """Body rate about FRD z (rad/s)."""
+    lat: int
+    """Latitude (degE7), int32."""
+    lon: int
+    """Longitude (degE7), int32."""
+    alt: int
+    """Altitude (mm), int32; the WGS84 ellipsoidal height taken as AMSL."""
+    vx: int
+    """Velocity north (cm/s), int16."""
+    vy: int
+    """Velocity east (cm/s), int16."""
+    vz: int
+    """Velocity down (cm/s), int16."""
+    xacc: int
+    """Specific force along body FRD x, what an accelerometer reads (mG), int16."""
+    yacc: int
+    """Specific force along body FRD y (mG), int16."""
+    zacc: int
+    """Specific force along body FRD z (mG), int16; about -1000 at rest."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.time_usec, (int, np.integer)) and 0 <= self.time_usec <= UINT64_MAX):
+            raise ValueError(f"time_usec: must be an integer in [0, 2^64), got {self.time_usec!r}")
+        for name in ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+                raise ValueError(f"{name}: must be a finite number, got {value!r}")
+        for name, (lo, hi) in _INT_FIELD_RANGES.items():
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+                raise ValueError(f"{name}: must be an integer in [{lo}, {hi}], got {value!r}")
+
+    @classmethod
+    def from_message(cls, msg: Any) -> HilStateFields:
+        """From any object with the HIL_STATE attribute names (a pymavlink MAVLink_hil_state_message)."""
+        names = [f.name for f in dataclass_fields(cls)]
+        missing = [n for n in names if not hasattr(msg, n)]
+        if missing:
+            raise ValueError(f"not a HIL_STATE message: missing {', '.join(missing)}")
+        return cls(**{n: getattr(msg, n) for n in names})
+
+    def as_kwargs(self) -> dict[str, int | float]:
+        """Keyword arguments for pymavlink's ``hil_state_send`` / ``hil_state_encode``."""
+        return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
+
+
+def _saturated_int(value: float, limits: tuple[int, int]) -> int:
+    """Round to the nearest integer and clamp into limits (saturate, never wrap)."""
+    lo, hi = limits
+    return int(min(max(round(value), lo), hi))
+
+
+def hil_state_from_truth(x12: ArrayLike, accel_world_m_s2: ArrayLike,
+                         home: HomePosition | tuple[float, float, float],
+                         time_usec: int, *, gravity_m_s2: float = 9.81) -> HilStateFields:
+    """The HIL_STATE fields of a course-frame truth state at simulated time time_usec (us).
+
+    x12 is the course state (quadmpc/vehicle.py order: omega FLU rad/s, theta rad, v ENU m/s,
+    p ENU m around home); accel_world_m_s2 is the kinematic acceleration dv/dt in the course
+    world frame (ENU, m/s^2), for example ``dynamics(...)[VEL]``.
+
+    The acceleration fields carry what an accelerometer reads, the specific force
+    ``a - g_vector`` in body FRD (so at rest zacc = -g in mG, about -1000): HIL_STATE's definition
+    says only "X acceleration (mG)", and the consumers of these fields (PX4's HIL_STATE_QUATERNION
+    handler publishes them as vehicle_acceleration, which is body-frame specific force) read
+    them so. gravity_m_s2 is the model's gravity (course: 9.81); the mG unit is 9.80665e-3 m/s^2.
+
+    Integer fields are rounded to nearest and saturated to their int16/int32 range (a velocity
+    beyond +-327.67 m/s reads +-327.67, it does not wrap). Angles are in (-pi, pi].
+    """
+    x = np.asarray(x12, dtype=np.float64)
+    accel = np.asarray(accel_world_m_s2, dtype=np.float64)
+    if x.shape != (N_STATES,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"x12: expected {N_STATES} finite numbers, got shape {x.shape}")
+    if accel.shape != (3,) or not np.all(np.isfinite(accel)):
+        raise ValueError(f"accel_world_m_s2: expected 3 finite numbers, got {accel}")
+    if not isinstance(time_usec, (int, np.integer)) or not 0 <= time_usec <= UINT64_MAX:
+        raise ValueError(f"time_usec: must be an integer in [0, 2^64), got {time_usec!r}")
+
+    rotation_c = rotation_from_course_attitude(x[THETA])
+    roll, pitch, yaw = ned_euler_from_rotation(ned_rotation_from_course_rotation(rotation_c))
+    rates_frd = frd_rates_from_course_omega(x[OMEGA])
+    lat_deg, lon_deg, alt_m = geodetic_from_local_enu(x[POS], home)
+    vel_ned = ned_from_enu(x[VEL])
+    specific_force_flu = rotation_c.T @ (accel - np.array([0.0, 0.0, -gravity_m_s2]))
+    specific_force_frd_mg = frd_from_flu(specific_force_flu) / (STANDARD_GRAVITY_M_S2 * 1e-3)
+
+    return HilStateFields(
+        time_usec=int(time_usec),
+        roll=float(roll), pitch=float(pitch), yaw=float(yaw),
+        rollspeed=float(rates_frd[0]), pitchspeed=float(rates_frd[1]), yawspeed=float(rates_frd[2]),
+        lat=_saturated_int(float(lat_deg) * 1e7, INT32_RANGE),
+        lon=_saturated_int(float(lon_deg) * 1e7, INT32_RANGE),
+        alt=_saturated_int(float(alt_m) * 1e3, INT32_RANGE),
+        vx=_saturated_int(vel_ned[0] * 100.0, INT16_RANGE),
+        vy=_saturated_int(vel_ned[1] * 100.0, INT16_RANGE),
+        vz=_saturated_int(vel_ned[2] * 100.0, INT16_RANGE),
+        xacc=_saturated_int(specific_force_frd_mg[0], INT16_RANGE),
+        yacc=_saturated_int(specific_force_frd_mg[1], INT16_RANGE),
+        zacc=_saturated_int(specific_force_frd_mg[2], INT16_RANGE),
+    )
+
+
+def course_state_from_hil_state(fields: HilStateFields,
+                                home: HomePosition | tuple[float, float, float]) -> FloatArray:
+    """The course-frame 12-state vector (vehicle.py order, SI) that a HIL_STATE describes.
+
+    Exactly as precise as the fields: about 1.1 cm in latitude, 0.77 cm in longitude (at the
+    default home), 1 mm in altitude, 1 cm/s in velocity, float32 in angles and rates; a
+    saturated velocity stays saturated. Angles come out with beta in [-pi/2, pi/2] and alpha,
+    gamma in (-pi, pi]: unwrap against the previous estimate if the yaw may pass pi.
+    The acceleration fields are not part of the state: see `specific_force_frd_from_hil_state`.
+    """
+    x = np.zeros(N_STATES)
+    x[OMEGA] = course_omega_from_frd_rates([fields.rollspeed, fields.pitchspeed, fields.yawspeed])
+    x[THETA] = course_attitude_from_ned_euler([fields.roll, fields.pitch, fields.yaw])
+    x[VEL] = enu_from_ned(np.array([fields.vx, fields.vy, fields.vz], dtype=np.float64) / 100.0)
+    x[POS] = local_enu_from_geodetic(fields.lat * 1e-7, fields.lon * 1e-7, fields.alt * 1e-3, home)
+    return x
+
+
+def specific_force_frd_from_hil_state(fields: HilStateFields) -> FloatArray:
+    """The accelerometer reading of a HIL_STATE: specific force in body FRD (m/s^2)."""
+    return np.array([fields.xacc, fields.yacc, fields.zacc], dtype=np.float64) * STANDARD_GRAVITY_M_S2 * 1e-3
+
+
+__all__ = [
+    "ENU_TO_NED", "FLU_TO_FRD", "ned_from_enu", "enu_from_ned", "frd_from_flu", "flu_from_frd",
+    "frd_rates_from_course_omega", "course_omega_from_frd_rates", "wrap_angle",
+    "rotation_from_course_attitude", "course_attitude_from_rotation",
+    "rotation_from_ned_euler", "ned_euler_from_rotation",
+    "ned_rotation_from_course_rotation", "course_rotation_from_ned_rotation",
+    "ned_euler_from_course_attitude", "course_attitude_from_ned_euler",
+    "quaternion_from_rotation", "rotation_from_quaternion",
+    "ned_quaternion_from_course_attitude", "course_attitude_from_ned_quaternion",
+    "WGS84_A_M", "WGS84_F", "WGS84_B_M", "WGS84_E2", "HomePosition", "DEFAULT_HOME", "parse_home",
+    "ecef_from_geodetic", "geodetic_from_ecef", "geodetic_from_local_enu", "local_enu_from_geodetic",
+    "STANDARD_GRAVITY_M_S2", "HilStateFields", "hil_state_from_truth", "course_state_from_hil_state",
+    "specific_force_frd_from_hil_state",
+]
