@@ -1,0 +1,179 @@
+"""The shared MAVLink transport and both sides' HIL message codecs, on real loopback UDP sockets."""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from quadmpc.mavlink_transport import (
+    ACTUATOR_FULL_SCALE,
+    ARMED_MODE,
+    LOCKSTEP_FLAG,
+    MavlinkCodec,
+    UdpMavlinkEndpoint,
+    mavlink2,
+)
+
+
+def x25_crc(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX, written from the specification (independent of pymavlink)."""
+    crc = 0xFFFF
+    for byte in data:
+        tmp = byte ^ (crc & 0xFF)
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+def actuator_message(time_usec: int = 20_000) -> mavlink2.MAVLink_hil_actuator_controls_message:
+    return mavlink2.MAVLink_hil_actuator_controls_message(time_usec, [0.5] * 4 + [0.0] * 12, ARMED_MODE,
+                                                          LOCKSTEP_FLAG)
+
+
+def test_frames_are_mavlink2_with_the_standard_crc() -> None:
+    codec = MavlinkCodec(7, 1)
+    frame = codec.pack(actuator_message())
+    assert frame[0] == 0xFD  # MAVLink 2 start marker
+    payload_len = frame[1]
+    msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+    assert msg_id == 93 and frame[5] == 7 and frame[6] == 1
+    crc_extra = mavlink2.MAVLink_hil_actuator_controls_message.crc_extra
+    body = frame[1:10 + payload_len]
+    (crc_on_wire,) = struct.unpack("<H", frame[10 + payload_len:12 + payload_len])
+    assert crc_on_wire == x25_crc(body + bytes([crc_extra]))
+    # Sequence numbers advance per frame.
+    assert codec.pack(actuator_message())[4] == (frame[4] + 1) % 256
+
+
+def test_round_trip_keeps_the_fields() -> None:
+    sender, receiver = MavlinkCodec(3, 1), MavlinkCodec(3, 25)
+    [message] = receiver.parse_datagram(sender.pack(actuator_message(123_456_789)))
+    assert message.get_type() == "HIL_ACTUATOR_CONTROLS"
+    assert message.get_srcSystem() == 3 and message.time_usec == 123_456_789
+    assert message.controls[:4] == [0.5] * 4 and message.mode == 129 and message.flags == 1
+
+
+@pytest.mark.parametrize("fault, damage", [
+    ("garbage", lambda f: b"hello, this is not MAVLink at all"),
+    ("garbage", lambda f: b"\x00" + f),
+    ("truncated", lambda f: f[:25]),
+    ("truncated", lambda f: f[:-1]),
+    ("truncated", lambda f: b""),
+    ("truncated", lambda f: f + f[:7]),
+    ("bad_crc", lambda f: f[:-2] + bytes([f[-2] ^ 0x55, f[-1]])),
+    ("bad_crc", lambda f: f[:20] + bytes([f[20] ^ 0x01]) + f[21:]),
+    ("unknown_message", lambda f: f[:7] + b"\x77\x77\x00" + f[10:]),
+])
+def test_each_bad_datagram_is_counted_once_and_the_next_one_parses(fault: str, damage) -> None:
+    codec = MavlinkCodec(1, 25)
+    frame = MavlinkCodec(1, 1).pack(actuator_message())
+    good_in_bad = codec.parse_datagram(damage(frame))
+    assert getattr(codec.counters, fault) == 1
+    assert codec.counters.dropped == 1
+    # A whole valid frame inside a bad datagram is still delivered (the datagram is still counted).
+    assert len(good_in_bad) == (1 if frame in damage(frame) else 0)
+    assert len(codec.parse_datagram(frame)) == 1
+    assert codec.counters.dropped == 1
+
+
+def test_random_bytes_never_raise_and_never_become_messages() -> None:
+    codec = MavlinkCodec(1, 25)
+    rng = np.random.default_rng(1)
+    for i in range(3000):
+        assert codec.parse_datagram(rng.bytes(int(rng.integers(0, 300)))) == []
+    assert codec.counters.dropped == 3000
+    assert len(codec.parse_datagram(MavlinkCodec(1, 1).pack(actuator_message()))) == 1
+
+
+def test_udp_endpoints_exchange_and_count_on_real_sockets() -> None:
+    with UdpMavlinkEndpoint("127.0.0.1", 0, 1, 25) as a, UdpMavlinkEndpoint("127.0.0.1", 0, 1, 1) as b:
+        assert a.address[1] != 0
+        a.sock.sendto(b"garbage", b.address)
+        a.send_to(actuator_message(40_000), b.address)
+        received = []
+        deadline = time.monotonic() + 2.0
+        while len(received) < 1 and time.monotonic() < deadline:
+            b.wait_readable(0.1)
+            received.extend(b.receive())
+        [(message, sender)] = received
+        assert message.time_usec == 40_000 and sender == a.address
+        assert b.counters.garbage == 1 and b.counters.datagrams == 2
+        assert list(b.receive()) == []  # nothing waiting: returns at once
+        # Sending to a port nobody listens on is not an error on an unconnected socket.
+        assert a.send_to(actuator_message(), ("127.0.0.1", 9)) in (True, False)
+
+
+def test_sitl_decodes_actuator_controls_in_the_contract_scale() -> None:
+    from sitl.hil_link import actuator_command_from_message
+
+    rotor = np.array([0.1, 0.7, 1.2, 1.5])
+    from autopilot.hil_link import actuator_controls_message
+
+    message = actuator_controls_message(60_000, rotor, armed=True, lockstep=True)
+    assert np.allclose(message.controls[:4], rotor / 1.5) and message.controls[4:] == [0.0] * 12
+    [wire] = MavlinkCodec(1, 25).parse_datagram(MavlinkCodec(1, 1).pack(message))
+    command = actuator_command_from_message(wire)
+    assert command.time_usec == 60_000 and command.armed and command.lockstep
+    np.testing.assert_allclose(command.rotor_command, rotor, rtol=1e-6)  # float32 on the wire
+    disarmed = actuator_controls_message(80_000, rotor, armed=False, lockstep=False)
+    assert disarmed.mode == 0 and disarmed.flags == 0 and list(disarmed.controls) == [0.0] * 16
+    assert np.all(actuator_command_from_message(disarmed).rotor_command == 0.0)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -0.5, 1.5])
+def test_sitl_refuses_non_finite_or_out_of_range_controls(bad: float) -> None:
+    from sitl.hil_link import actuator_command_from_message
+
+    message = mavlink2.MAVLink_hil_actuator_controls_message(0, [0.5, bad, 0.5, 0.5] + [0.0] * 12, ARMED_MODE, 1)
+    [wire] = MavlinkCodec(1, 25).parse_datagram(MavlinkCodec(1, 1).pack(message))
+    with pytest.raises(ValueError):
+        actuator_command_from_message(wire)
+
+
+def test_hil_state_over_the_wire_decodes_to_the_truth_within_its_quantisation() -> None:
+    from autopilot.hil_link import course_state, hil_state_fields
+    from sitl.hil_link import hil_state_message
+
+    home = (46.5191, 6.5668, 400.0)
+    truth = np.array([0.01, -0.02, 0.03, 0.02, -0.01, 0.3, 0.51, -0.27, 0.12, 1.234, -0.567, 0.89])
+    message = hil_state_message(truth, np.zeros(3), home, 1_000_000, 9.81)
+    [wire] = MavlinkCodec(1, 1).parse_datagram(MavlinkCodec(1, 25).pack(message))
+    decoded = course_state(hil_state_fields(wire), home)
+    # Quantisation of HIL_STATE (mavlink-notes.md): lat 1.1 cm, lon 0.77 cm, alt 1 mm, velocity 1 cm/s.
+    assert np.all(np.abs(decoded[9:11] - truth[9:11]) <= 0.0056 + 1e-6)
+    assert abs(decoded[11] - truth[11]) <= 0.0005 + 1e-6
+    assert np.all(np.abs(decoded[6:9] - truth[6:9]) <= 0.005 + 1e-9)
+    np.testing.assert_allclose(decoded[:6], truth[:6], atol=1e-6)  # float32 angles and rates
+
+
+def test_course_state_unwraps_roll_and_yaw_against_the_previous_state() -> None:
+    from autopilot.hil_link import course_state, hil_state_fields
+    from sitl.hil_link import hil_state_message
+
+    home = (46.5191, 6.5668, 400.0)
+    truth = np.zeros(12)
+    truth[5] = math.pi + 0.1  # yaw past pi, as the course integrates it
+    fields = hil_state_fields(hil_state_message(truth, np.zeros(3), home, 0, 9.81))
+    previous = np.zeros(12)
+    previous[5] = math.pi - 0.05
+    assert course_state(fields, home, previous)[5] == pytest.approx(math.pi + 0.1, abs=1e-6)
+    assert course_state(fields, home)[5] == pytest.approx(-math.pi + 0.1, abs=1e-6)
+
+
+def test_hil_state_with_nan_is_refused() -> None:
+    from autopilot.hil_link import hil_state_fields
+
+    message = mavlink2.MAVLink_hil_state_message(0, math.nan, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    [wire] = MavlinkCodec(1, 1).parse_datagram(MavlinkCodec(1, 25).pack(message))
+    with pytest.raises(ValueError):
+        hil_state_fields(wire)
+
+
+def test_mavlink2_is_selected_for_mavutil_users_too() -> None:
+    assert os.environ.get("MAVLINK20") == "1"
+    assert ACTUATOR_FULL_SCALE == 1.5
