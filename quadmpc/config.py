@@ -79,12 +79,22 @@ class MpcSettings:
     input_y: tuple[float, float] = (-0.3, 0.3)
     input_z: tuple[float, float] = (-0.2, 0.3)
     input_yaw: tuple[float, float] = (-0.2, 0.2)
-    soft_penalty: float = 1e4
+    soft_penalty: float = 1e5
     """Exact-penalty weight on state-constraint slack in the soft fallback QP."""
-    eps_abs: float = 1e-6
-    """OSQP absolute tolerance."""
-    eps_rel: float = 1e-6
-    """OSQP relative tolerance."""
+    terminal_set: bool = True
+    """Constrain the last predicted state to the (scaled) maximal invariant set of the LQR loop."""
+    eps_abs: float = 1e-4
+    """OSQP absolute tolerance before polishing (the polish makes the answer exact on its active set)."""
+    eps_rel: float = 1e-4
+    """OSQP relative tolerance before polishing."""
+    refine_eps: float = 1e-7
+    """Tolerance a solve continues to when OSQP's polish fails."""
+    check_termination: int = 5
+    """OSQP checks convergence every this many iterations (its default 25 wastes iterations here)."""
+    polishing: bool = True
+    """OSQP polishing on the detected active set."""
+    explicit_shortcut: bool = True
+    """Skip OSQP when the LQR plan satisfies every constraint: it is then the QP's exact optimum."""
     max_iter: int = 4000
     """OSQP iteration cap per solve."""
 
@@ -102,6 +112,8 @@ class MpcSettings:
         _require(self.eps_abs > 0, "eps_abs", "must be > 0", self.eps_abs)
         _require(self.eps_rel > 0, "eps_rel", "must be > 0", self.eps_rel)
         _require(self.max_iter >= 1, "max_iter", "must be >= 1", self.max_iter)
+        _require(self.refine_eps > 0, "refine_eps", "must be > 0", self.refine_eps)
+        _require(self.check_termination >= 1, "check_termination", "must be >= 1", self.check_termination)
 
 
 @dataclass(frozen=True)
@@ -118,8 +130,20 @@ class EstimatorSettings:
     """Kalman Q on d (per step): larger tracks a changing disturbance faster."""
     measurement_noise: float = 1e-6
     """Kalman R on each measured state (units squared)."""
+    initial_disturbance_variance: float = 1e-2
+    """Kalman prior variance of d (d starts at 0; the course's bias is -0.1)."""
+    lateral_disturbance: Literal["force", "input"] = "force"
+    """How x and y model d. force: a constant acceleration on v_x / v_y (m/s^2; wind), which
+    makes a wind force offset-free; input: B_d = B, like z and yaw (a moment, in input units)."""
+    unmeasured: tuple[str, ...] = ()
+    """Subsystem states the estimator does not use (state names such as "v_z"); a choice that
+    makes an augmented model undetectable is refused at start."""
     observer_poles: tuple[float, ...] = (0.0, 0.05, 0.1)
     """Luenberger poles of the augmented z model (the report's choice)."""
+    observer_poles_lateral: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2)
+    """Luenberger poles of the augmented x and y models (5 states)."""
+    observer_poles_yaw: tuple[float, ...] = (0.0, 0.05, 0.1)
+    """Luenberger poles of the augmented yaw model."""
 
     def validate(self) -> None:
         _require(self.kind in ("kalman", "luenberger"), "kind", "must be kalman or luenberger", self.kind)
@@ -128,8 +152,19 @@ class EstimatorSettings:
                      self.disturbance_on)
         for name in ("process_noise_state", "process_noise_disturbance", "measurement_noise"):
             _require(getattr(self, name) > 0, name, "must be > 0", getattr(self, name))
-        _require(all(abs(p) < 1 for p in self.observer_poles), "observer_poles",
-                 "must lie inside the unit circle", self.observer_poles)
+        _require(self.initial_disturbance_variance > 0, "initial_disturbance_variance", "must be > 0",
+                 self.initial_disturbance_variance)
+        _require(self.lateral_disturbance in ("force", "input"), "lateral_disturbance", "must be force or input",
+                 self.lateral_disturbance)
+        from quadmpc.linearisation import SUBSYSTEM_SPECS
+        names = {n for spec in SUBSYSTEM_SPECS.values() for n in spec.state_names}
+        for name in self.unmeasured:
+            _require(name in names, "unmeasured", f"must name subsystem states ({', '.join(sorted(names))})",
+                     self.unmeasured)
+        for field_name, count in (("observer_poles", 3), ("observer_poles_lateral", 5), ("observer_poles_yaw", 3)):
+            poles = getattr(self, field_name)
+            _require(len(poles) == count and all(abs(p) < 1 for p in poles), field_name,
+                     f"must be {count} poles inside the unit circle", poles)
 
 
 @dataclass(frozen=True)
@@ -142,6 +177,9 @@ class NmpcSettings:
     r: float = 4.0
     input_penalty: Literal["deviation", "total-thrust"] = "deviation"
     """deviation: r |u - u_s|^2; total-thrust: the authors' r (u1+u2+u3+u4)^2 (pulls z low)."""
+    terminal_weight: float = 1.0
+    """The state cost on the last node x_N, as a multiple of the stage weights (0 = the authors' sum over
+    i = 0..N-1, where x_0 is given; 1 = a plain sum over x_1..x_N)."""
     sqp_iterations: int = 1
     """SQP iterations per control step (1 = real-time iteration)."""
     max_sqp_iterations: int = 4
@@ -152,10 +190,21 @@ class NmpcSettings:
     """Iterations allowed on the first step (no previous solution to shift)."""
     cold_start_turn_s: float = 4.0
     """The cold-start guess turns roll and pitch to upright (nearest 2 pi multiple) over this time."""
+    hessian: Literal["gauss-newton", "exact"] = "gauss-newton"
+    """gauss-newton: the cost Hessian (P constant); exact: plus the dynamics' curvature weighted by the
+    QP multipliers, convexified per stage (P updated every iteration; about 4 ms more per iteration)."""
     rk4_substeps: int = 1
     """RK4 steps per Ts in the prediction model (1 = the report's RK4 over Ts)."""
     regularisation: float = 1e-4
     """Levenberg-Marquardt weight on |dz|^2 added to the Gauss-Newton Hessian (keeps P positive definite)."""
+    reference_reach_m: float = 1e9
+    """The position target is moved to at most this far from the vehicle (a reference governor)."""
+    trust_region_rad: float = 0.5
+    """Largest roll or pitch change of the trajectory in one SQP step (a box trust region)."""
+    trust_region_input: float = 1.5
+    """Largest change of any rotor command of the trajectory in one SQP step."""
+    line_search_steps: int = 8
+    """Backtracking halvings on the l1 merit per SQP step (0 = always the full Gauss-Newton step)."""
     yaw_wrap: Literal["nearest", "none"] = "nearest"
     """nearest: aim at the copy of the yaw reference (mod 2 pi) nearest the measured yaw; none: as given."""
     divergence_bound: float = 1e4
@@ -168,10 +217,12 @@ class NmpcSettings:
     """OSQP absolute tolerance."""
     eps_rel: float = 1e-4
     """OSQP relative tolerance."""
-    max_iter: int = 400
+    max_iter: int = 2000
     """OSQP iteration cap per QP."""
     check_termination: int = 10
     """OSQP checks convergence every this many iterations."""
+    max_inexact_primal_residual: float = 1e-2
+    """A QP stopped at max_iter is still used as an SQP step when its primal residual is below this."""
 
     def validate(self) -> None:
         _require(self.horizon >= 1, "horizon", "must be >= 1", self.horizon)
@@ -180,14 +231,20 @@ class NmpcSettings:
         _require(self.r > 0, "r", "must be > 0", self.r)
         _require(self.input_penalty in ("deviation", "total-thrust"), "input_penalty",
                  "must be deviation or total-thrust", self.input_penalty)
+        _require(self.terminal_weight >= 0, "terminal_weight", "must be >= 0", self.terminal_weight)
         _require(self.sqp_iterations >= 1, "sqp_iterations", "must be >= 1", self.sqp_iterations)
         _require(self.max_sqp_iterations >= 1, "max_sqp_iterations", "must be >= 1", self.max_sqp_iterations)
         _require(self.sqp_step_tolerance >= 0, "sqp_step_tolerance", "must be >= 0", self.sqp_step_tolerance)
         _require(self.cold_start_iterations >= 1, "cold_start_iterations", "must be >= 1",
                  self.cold_start_iterations)
         _require(self.cold_start_turn_s > 0, "cold_start_turn_s", "must be > 0", self.cold_start_turn_s)
+        _require(self.hessian in ("gauss-newton", "exact"), "hessian", "must be gauss-newton or exact", self.hessian)
         _require(self.rk4_substeps >= 1, "rk4_substeps", "must be >= 1", self.rk4_substeps)
         _require(self.regularisation > 0, "regularisation", "must be > 0", self.regularisation)
+        _require(self.reference_reach_m > 0, "reference_reach_m", "must be > 0", self.reference_reach_m)
+        _require(self.trust_region_rad > 0, "trust_region_rad", "must be > 0", self.trust_region_rad)
+        _require(self.trust_region_input > 0, "trust_region_input", "must be > 0", self.trust_region_input)
+        _require(self.line_search_steps >= 0, "line_search_steps", "must be >= 0", self.line_search_steps)
         _require(self.yaw_wrap in ("nearest", "none"), "yaw_wrap", "must be nearest or none", self.yaw_wrap)
         _require(self.divergence_bound > 0, "divergence_bound", "must be > 0", self.divergence_bound)
         _require(self.divergence_growth > 1, "divergence_growth", "must be > 1", self.divergence_growth)
@@ -195,6 +252,8 @@ class NmpcSettings:
         _require(self.eps_abs > 0, "eps_abs", "must be > 0", self.eps_abs)
         _require(self.eps_rel > 0, "eps_rel", "must be > 0", self.eps_rel)
         _require(self.max_iter >= 1, "max_iter", "must be >= 1", self.max_iter)
+        _require(self.max_inexact_primal_residual >= 0, "max_inexact_primal_residual", "must be >= 0",
+                 self.max_inexact_primal_residual)
         _require(self.check_termination >= 0, "check_termination", "must be >= 0", self.check_termination)
 
 

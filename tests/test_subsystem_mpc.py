@@ -1,0 +1,190 @@
+"""Subsystem MPCs on their own linear models: QP answers, regulation, tracking, targets, fallbacks."""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from autopilot.steady_state_target import SteadyStateTarget
+from autopilot.subsystem_mpc import SolverSettings, SubsystemMpc, design_subsystem_mpc
+from quadmpc.linearisation import decompose
+from quadmpc.vehicle import VehicleParams
+
+Q = {"x": np.diag([1.0, 1, 10, 50]), "y": np.diag([1.0, 1, 10, 50]), "z": np.diag([1.0, 10]), "yaw": np.eye(2)}
+TILT = 0.035
+START = {"x": [0, 0, 0, 2.0], "y": [0, 0, 0, 2.0], "z": [0, 2.0], "yaw": [0, math.radians(45)]}
+SYSTEMS = decompose(VehicleParams())
+
+
+def _mpc(name, **solver):
+    s = SYSTEMS[name]
+    design = design_subsystem_mpc(s, Q[name], 1.0, 40, s.spec.input_min, s.spec.input_max, TILT)
+    return SubsystemMpc(design, SolverSettings(**solver))
+
+
+def _independent_solve(mpc: SubsystemMpc, x0, reference=0.0):
+    """The report's QP in the original variables (states and inputs), solved by Clarabel."""
+    d = mpc.design
+    s = d.system
+    N, n = d.horizon, s.n_states
+    target = mpc.target_problem.solve(reference)
+    X, U = cp.Variable((N + 1, n)), cp.Variable(N)
+    dx = X - np.tile(target.state, (N + 1, 1))
+    cons = [X[0] == x0]
+    for k in range(N):
+        cons += [X[k + 1] == s.A @ X[k] + s.B[:, 0] * U[k], U[k] >= d.input_min, U[k] <= d.input_max]
+        if d.tilt_max is not None:
+            cons += [cp.abs(X[k + 1, s.spec.constrained_state]) <= d.tilt_max]
+    if d.terminal_set is not None:
+        cons += [d.terminal_set.H @ dx[N] <= d.terminal_set.h]
+    cost = sum(cp.quad_form(dx[k], d.Q) + cp.square(U[k] - target.input) for k in range(N))
+    cost += cp.quad_form(dx[N], d.P)
+    cp.Problem(cp.Minimize(cost), cons).solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10,
+                                              tol_feas=1e-10)
+    return X.value, U.value
+
+
+@pytest.mark.parametrize("name", ["x", "y", "z", "yaw"])
+def test_qp_matches_an_independent_solver_with_active_constraints(name):
+    mpc = _mpc(name, explicit_shortcut=False)
+    x0 = np.array(START[name])
+    step = mpc.step(x0, 0.0)
+    X, U = _independent_solve(mpc, x0)
+    assert step.status == "optimal"
+    np.testing.assert_allclose(step.predicted_inputs, U, atol=1e-4)
+    np.testing.assert_allclose(step.predicted_states, X, atol=1e-4)
+
+
+def test_unconstrained_case_is_the_dense_kkt_solution():
+    """Near the target no constraint is active: the plan solves the equality-constrained KKT system."""
+    mpc = _mpc("x")
+    d, s = mpc.design, mpc.design.system
+    x0 = np.array([0.001, 0.0005, -0.002, 0.01])
+    step = mpc.step(x0, 0.0)
+    assert step.explicit and step.iterations == 0
+    N, n = d.horizon, s.n_states
+    # Variables [x_1..x_N, u_0..u_{N-1}]; dynamics as equalities; dense KKT solve.
+    nz = N * n + N
+    H = np.zeros((nz, nz))
+    for k in range(N - 1):
+        H[k * n:(k + 1) * n, k * n:(k + 1) * n] = 2 * d.Q
+    H[(N - 1) * n:N * n, (N - 1) * n:N * n] = 2 * d.P
+    H[N * n:, N * n:] = 2 * np.eye(N)
+    E = np.zeros((N * n, nz))
+    b = np.zeros(N * n)
+    for k in range(N):
+        E[k * n:(k + 1) * n, k * n:(k + 1) * n] = -np.eye(n)
+        E[k * n:(k + 1) * n, N * n + k] = s.B[:, 0]
+        if k == 0:
+            b[:n] = -s.A @ x0
+        else:
+            E[k * n:(k + 1) * n, (k - 1) * n:k * n] = s.A
+    kkt = np.block([[H, E.T], [E, np.zeros((N * n, N * n))]])
+    sol = np.linalg.solve(kkt, np.concatenate([np.zeros(nz), b]))
+    np.testing.assert_allclose(step.predicted_inputs, sol[N * n:nz], atol=1e-8)
+    # And OSQP, forced to run, agrees.
+    forced = _mpc("x", explicit_shortcut=False).step(x0, 0.0)
+    np.testing.assert_allclose(forced.predicted_inputs, sol[N * n:nz], atol=1e-4)
+
+
+def _simulate(name, x0, reference, steps=50, **solver):
+    mpc = _mpc(name, **solver)
+    s = SYSTEMS[name]
+    x = np.array(x0, dtype=float)
+    xs, us, statuses = [x.copy()], [], []
+    for _ in range(steps):
+        step = mpc.step(x, reference)
+        us.append(step.input)
+        statuses.append(step.status)
+        x = s.A @ x + s.B[:, 0] * step.input
+        xs.append(x.copy())
+    return np.array(xs), np.array(us), statuses
+
+
+def _settling_step(xs, out, reference, offset, fraction=0.02):
+    err = np.abs(xs[:, out] - reference)
+    outside = np.where(err > fraction * abs(offset))[0]
+    return 0 if len(outside) == 0 else int(outside[-1]) + 1
+
+
+@pytest.mark.parametrize("name", ["x", "y", "z", "yaw"])
+def test_regulation_on_the_linear_model(name):
+    """Report 3.1: from 2 m / 45 degrees, within 2 % by 8 s, every bound held."""
+    s = SYSTEMS[name]
+    xs, us, statuses = _simulate(name, START[name], 0.0)
+    out = s.spec.output_state
+    assert _settling_step(xs, out, 0.0, START[name][out]) * 0.2 <= 8.0
+    assert set(statuses) == {"optimal"}
+    assert np.all(us >= s.spec.input_min - 1e-9) and np.all(us <= s.spec.input_max + 1e-9)
+    if s.spec.constrained_state is not None:
+        assert np.max(np.abs(xs[:, s.spec.constrained_state])) <= TILT + 1e-6
+
+
+def test_z_settles_faster_than_x_and_y():
+    times = {}
+    for name in ("x", "y", "z"):
+        xs, _, _ = _simulate(name, START[name], 0.0)
+        times[name] = _settling_step(xs, SYSTEMS[name].spec.output_state, 0.0, 2.0)
+    assert times["z"] < times["x"] and times["z"] < times["y"]
+
+
+@pytest.mark.parametrize("name", ["x", "y", "z", "yaw"])
+def test_tracking_a_constant_reference_is_regulation_shifted(name):
+    """Report 3.2: starting at rest at the origin and tracking r behaves like regulating from -r."""
+    s = SYSTEMS[name]
+    out = s.spec.output_state
+    r = START[name][out]
+    from_origin, us_t, _ = _simulate(name, np.zeros(s.n_states), r)
+    shifted_start = np.zeros(s.n_states)
+    shifted_start[out] = -r
+    regulated, us_r, _ = _simulate(name, shifted_start, 0.0)
+    np.testing.assert_allclose(from_origin[:, out] - r, regulated[:, out], atol=1e-4)
+    np.testing.assert_allclose(us_t, us_r, atol=1e-4)
+
+
+def test_target_matches_the_report_qp_with_a_disturbance():
+    s = SYSTEMS["z"]
+    target = SteadyStateTarget(s.A, s.B, s.C, -0.2, 0.3)
+    got = target.solve(1.5, -0.1)
+    xs, us = cp.Variable(2), cp.Variable()
+    cp.Problem(cp.Minimize(cp.square(us)),
+               [xs == s.A @ xs + s.B[:, 0] * us + s.B[:, 0] * (-0.1), s.C @ xs == 1.5, us >= -0.2, us <= 0.3]
+               ).solve(solver="CLARABEL")
+    assert got.feasible
+    np.testing.assert_allclose(got.state, xs.value, atol=1e-7)
+    assert got.input == pytest.approx(float(us.value), abs=1e-7)
+    assert got.input == pytest.approx(0.1)
+
+
+def test_unreachable_target_is_reported():
+    s = SYSTEMS["z"]
+    got = SteadyStateTarget(s.A, s.B, s.C, -0.2, 0.3).solve(0.0, -0.5)  # needs u_s = 0.5 > 0.3
+    assert not got.feasible and "outside" in got.reason
+    assert got.input == pytest.approx(0.3)
+
+
+def test_infeasible_start_falls_back_and_recovers():
+    """10 m off with the tilt bound: the terminal set is out of reach, the soft QP takes over."""
+    xs, us, statuses = _simulate("x", [0, 0, 0, 10.0], 0.0, steps=120)
+    assert statuses[0] in ("soft", "lqr")
+    assert statuses[-1] == "optimal"
+    assert abs(xs[-1, 3]) < 0.02
+    assert np.all(np.abs(us) <= 0.3 + 1e-9)
+
+
+def test_bad_input_never_raises():
+    mpc = _mpc("z")
+    step = mpc.step(np.array([np.nan, 0.0]), 1.0)
+    assert step.status == "lqr" and step.input == 0.0
+    step = mpc.step(np.array([0.0, 0.0]), float("inf"))
+    assert step.status == "lqr"
+
+
+def test_disturbance_shifts_the_terminal_set_scale():
+    mpc = _mpc("z")
+    step = mpc.step(np.array([0.0, 0.5]), 0.0, disturbance=-0.1)
+    assert step.target.input == pytest.approx(0.1)
+    assert mpc.terminal_scale == pytest.approx(min(1.0, 0.2 / 0.3, 0.3 / 0.2))
