@@ -1,0 +1,151 @@
+"""`quadmpc report LOG [--json]`: the metrics of a flight, from its log alone.
+
+The flight metrics are `quadmpc.metrics.summary` of the log read back as a FlightRecord, so
+they are the very numbers `quadmpc fly --json` prints for the same flight (the real-time factor
+excepted: from the log it is estimated from the samples' send times). Added from the log:
+constraint violations counted per step, solve-time percentiles (the controller step's wall
+time and the solver's own account), fallbacks by law, and the telemetry's own health (gaps
+by cause, malformed samples, logger runs, services coming and going).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+import numpy as np
+
+PERCENTILES = (50, 90, 95, 99)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", metavar="LOG", help="flight log (SQLite) written by the ground station")
+    parser.add_argument("--vehicle", type=int, metavar="N", help="the vehicle to report (needed if the log holds several)")
+    parser.add_argument("--config", metavar="FILE", help="TOML configuration for the bounds judged (tilt, rotors, inputs)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _percentiles_ms(seconds: np.ndarray) -> dict[str, float]:
+    ms = np.asarray(seconds, dtype=float) * 1e3
+    ms = ms[np.isfinite(ms)]
+    if ms.size == 0:
+        return {**{f"p{p}": math.nan for p in PERCENTILES}, "max": math.nan}
+    return {**{f"p{p}": float(np.percentile(ms, p)) for p in PERCENTILES}, "max": float(np.max(ms))}
+
+
+def flight_report(log: str, vehicle: int | None = None, config: Any = None) -> dict[str, Any]:
+    """The report of one vehicle's flight in `log`: the summary of `fly --json` plus what the log adds."""
+    import sqlite3
+
+    from ground_station.flight_log import connect_read_only, read_flight_record, telemetry_health
+    from quadmpc.config import Config
+    from quadmpc.metrics import summary
+    from quadmpc.vehicle import I_ALPHA, I_BETA
+
+    config = config or Config()
+    record = read_flight_record(log, vehicle)
+    vehicle_id = vehicle
+    if vehicle_id is None:
+        from ground_station.flight_log import vehicles_in_log
+
+        conn = connect_read_only(log)
+        try:
+            vehicle_id = vehicles_in_log(conn)[0]
+        finally:
+            conn.close()
+    out = summary(record, config.mpc.tilt_max_rad)
+    out["vehicle"] = vehicle_id
+
+    tilt = np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]]), axis=1)
+    rotor = record.rotor_command
+    params = config.vehicle
+    tol = 1e-9  # a command exactly on its bound is inside it
+    boxes = {"x": config.mpc.input_x, "y": config.mpc.input_y, "z": config.mpc.input_z, "yaw": config.mpc.input_yaw}
+    inputs = record.subsystem_inputs if record.subsystem_inputs is not None else np.full((record.n_steps, 4), np.nan)
+    input_violations = {}
+    for j, (axis, (lo, hi)) in enumerate(boxes.items()):
+        v = inputs[:, j]
+        input_violations[axis] = int(np.sum(np.isfinite(v) & ((v < lo - tol) | (v > hi + tol))))
+    out["constraint_violations"] = {
+        "tilt_max_rad": config.mpc.tilt_max_rad,
+        "tilt_steps": int(np.sum(tilt > config.mpc.tilt_max_rad + tol)),
+        "max_tilt_violation_rad": out["max_tilt_violation_rad"],
+        "rotor_bounds": [params.rotor_min, params.rotor_max],
+        "rotor_steps": int(np.sum(np.any((rotor < params.rotor_min - tol) | (rotor > params.rotor_max + tol), axis=1))),
+        "input_box_steps": input_violations,
+    }
+
+    conn = connect_read_only(log)
+    try:
+        (publisher,) = conn.execute("SELECT publisher FROM autopilot_control WHERE vehicle = ? ORDER BY id DESC LIMIT 1",
+                                    (vehicle_id,)).fetchone()
+        solver = [r[0] for r in conn.execute("SELECT solve_time_s FROM autopilot_control WHERE vehicle = ? AND "
+                                             "publisher = ?", (vehicle_id, publisher))]
+        missed = conn.execute("SELECT COALESCE(SUM(deadline_missed), 0) FROM autopilot_control WHERE vehicle = ? "
+                              "AND publisher = ?", (vehicle_id, publisher)).fetchone()[0]
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{log}: {exc}") from None
+    finally:
+        conn.close()
+    out["step_ms"] = _percentiles_ms(record.solve_time_s)
+    out["solver_ms"] = _percentiles_ms(np.array([math.nan if s is None else s for s in solver], dtype=float))
+    out["deadline_misses"] = int(missed)
+    by_law: dict[str, int] = {}
+    for s in record.status:
+        if s != "optimal":
+            by_law[s] = by_law.get(s, 0) + 1
+    out["fallbacks_by_law"] = by_law
+
+    health = telemetry_health(log, vehicle_id)
+    out["telemetry"] = {
+        "gaps": health["gaps"], "missing_samples": health["missing_samples"],
+        "gaps_by_cause": health["gaps_by_cause"], "gap_list": health["gap_list"],
+        "malformed": health["malformed"], "logger_runs": len(health["logger_runs"]),
+        "logger_killed": sum(1 for r in health["logger_runs"] if r["stopped_unix_s"] is None),
+        "service_events": health["service_events"], "rows": health["rows"],
+        "steps_without_truth": int(record.extra.get("steps_without_truth", 0)),
+        "steps_without_reference": int(record.extra.get("steps_without_reference", 0)),
+    }
+    return out
+
+
+def print_report(report: dict[str, Any], stream=sys.stdout) -> None:
+    from quadmpc.simulate import print_summary
+
+    print_summary(report, stream)
+    cv = report["constraint_violations"]
+    tel = report["telemetry"]
+    step, solver = report["step_ms"], report["solver_ms"]
+    lines = [
+        "  controller step ms " + ", ".join(f"{k} {v:.3f}" for k, v in step.items()),
+        "  solver ms          " + ", ".join(f"{k} {v:.3f}" for k, v in solver.items()),
+        f"  deadline misses {report['deadline_misses']}; fallbacks by law {report['fallbacks_by_law'] or 'none'}",
+        f"  violations: tilt over {cv['tilt_max_rad']} rad on {cv['tilt_steps']} steps (max by "
+        f"{cv['max_tilt_violation_rad']:.4f} rad), rotors out of {cv['rotor_bounds']} on {cv['rotor_steps']} steps, "
+        f"input boxes {cv['input_box_steps']}",
+        f"  telemetry: {tel['gaps']} gaps ({tel['missing_samples']} samples missing"
+        + (", " + ", ".join(f"{c}: {g['missing']}" for c, g in tel["gaps_by_cause"].items()) if tel["gaps_by_cause"] else "")
+        + f"), {tel['malformed']} malformed, {tel['logger_runs']} logger runs ({tel['logger_killed']} killed), "
+        f"{tel['steps_without_truth']} steps without truth",
+    ]
+    print("\n".join(lines), file=stream)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ground_station.flight_log import FlightLogError
+    from quadmpc.config import load_config
+
+    config = load_config(args.config)
+    try:
+        report = flight_report(args.log, args.vehicle, config)
+    except (FlightLogError, ValueError) as exc:
+        print(f"quadmpc report: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print_report(report)
+    return 0

@@ -1,0 +1,376 @@
+"""The ground station end to end with real processes: Zenoh sessions on loopback, SQLite files.
+
+The telemetry comes from tests/telemetry_source.py (real TelemetryPublisher processes flying a
+closed-form synthetic flight), so every logged number has an independent answer.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ground_station.flight_log import FlightLogError, describe_log_schema, open_log, read_flight_record, \
+    read_prediction, telemetry_health
+from quadmpc.metrics import summary
+from quadmpc.telemetry import TOPIC_LIST, TOPICS
+
+ROOT = Path(__file__).resolve().parent.parent
+TESTS = Path(__file__).resolve().parent
+sys.path.insert(0, str(TESTS))
+from telemetry_source import synthetic_record, truth_state  # noqa: E402
+
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+NOT_COMPARED = {"real_time_factor", "log"}
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class Process:
+    """A child process whose stderr is collected line by line (so a pipe never fills)."""
+
+    def __init__(self, args: list[str], ready: str | None = None) -> None:
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                                     cwd=str(ROOT))
+        self.lines: list[str] = []
+        self.stdout = ""
+        self._ready = threading.Event()
+        self._pattern = ready
+        self._err = threading.Thread(target=self._read_err, daemon=True)
+        self._err.start()
+        self._out = threading.Thread(target=self._read_out, daemon=True)
+        self._out.start()
+
+    def _read_err(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            if self._pattern and self._pattern in line:
+                self._ready.set()
+
+    def _read_out(self) -> None:
+        self.stdout = self.proc.stdout.read()
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        if not self._ready.wait(timeout_s):
+            self.proc.kill()
+            raise AssertionError(f"not ready: {' '.join(self.proc.args)}\n{''.join(self.lines)}")
+
+    def wait(self, timeout_s: float = 60.0) -> int:
+        try:
+            code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+        self._err.join(5)
+        self._out.join(5)
+        return code
+
+    def signal(self, signum: int) -> None:
+        self.proc.send_signal(signum)
+
+    @property
+    def text(self) -> str:
+        return "".join(self.lines)
+
+
+def ground_station(log: Path, *args: str) -> Process:
+    gs = Process([sys.executable, "-m", "ground_station", "--log", str(log), *args], ready="ground-station: logging")
+    gs.wait_ready()
+    return gs
+
+
+def source(*args: str) -> Process:
+    return Process([sys.executable, str(TESTS / "telemetry_source.py"), *args])
+
+
+def flight(tmp_path: Path, name: str, source_args: list[str], gs_args: list[str] | None = None,
+           endpoint: str | None = None) -> tuple[Path, dict, dict]:
+    """One synthetic flight logged peer to peer; returns the log, the publishers' counters and the GS's."""
+    endpoint = endpoint or free_endpoint()
+    log = tmp_path / f"{name}.db"
+    counters = tmp_path / f"{name}-counters.json"
+    gs = ground_station(log, "--until-services-leave", "--json", *(gs_args or ["--zenoh-listen", endpoint]))
+    src = source("--connect", endpoint, "--counters", str(counters), *source_args)
+    assert src.wait() == 0, src.text
+    assert gs.wait() == 0, gs.text
+    return log, json.loads(counters.read_text()), json.loads(gs.stdout.strip().splitlines()[-1])
+
+
+def assert_same_metrics(got: dict, want: dict, tol: float = 1e-9) -> None:
+    for key, value in want.items():
+        if key in NOT_COMPARED:
+            continue
+        if isinstance(value, dict):
+            assert_same_metrics(got[key], value, tol)
+        elif isinstance(value, float):
+            assert math.isclose(got[key], value, rel_tol=tol, abs_tol=tol) or (math.isnan(got[key]) and math.isnan(value)), \
+                (key, got[key], value)
+        else:
+            assert got[key] == value, (key, got[key], value)
+
+
+def published(counters: dict) -> int:
+    return sum(sum(c["sent"].values()) for c in counters.values())
+
+
+def test_log_has_one_typed_table_per_topic_in_wal_mode(tmp_path):
+    conn = open_log(tmp_path / "schema.db")
+    try:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        for topic in TOPIC_LIST:
+            info = {row[1]: row[2] for row in conn.execute(f"PRAGMA table_info({topic.table})")}
+            for name, kind in topic.columns():
+                assert info[name] == kind, (topic.table, name)
+            assert info["seq"] == "INTEGER" and info["publisher"] == "TEXT"
+        prediction = {row[1]: row[2] for row in conn.execute("PRAGMA table_info(autopilot_prediction)")}
+        assert prediction["states_rows"] == "INTEGER" and prediction["states"] == "BLOB"
+        truth = {row[1]: row[2] for row in conn.execute("PRAGMA table_info(sitl_truth)")}
+        assert truth["state_p_z"] == "REAL" and truth["rotor_applied_4"] == "REAL" and truth["time_usec"] == "INTEGER"
+    finally:
+        conn.close()
+    assert "CREATE TABLE IF NOT EXISTS sitl_truth" in describe_log_schema()
+
+
+def test_not_a_flight_log_is_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.db"
+    bad.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(FlightLogError, match="not a flight log"):
+        read_flight_record(bad)
+    with pytest.raises(FlightLogError, match="no such flight log"):
+        read_flight_record(tmp_path / "missing.db")
+    empty = tmp_path / "empty.db"
+    open_log(empty).close()
+    with pytest.raises(FlightLogError, match="no control steps"):
+        read_flight_record(empty)
+    code = subprocess.run([sys.executable, "-m", "quadmpc.cli", "report", str(bad)], env=ENV, capture_output=True,
+                          text=True)
+    assert code.returncode == 2 and "not a flight log" in code.stderr
+
+
+@pytest.mark.slow
+def test_whole_flight_logged_without_loss_and_report_matches_the_flight(tmp_path):
+    steps = 60
+    log, counters, gs = flight(tmp_path, "whole", ["--steps", str(steps)])
+    assert gs["received"] == gs["written"] == published(counters) == steps * (10 + 5) + 1
+    assert gs["gaps"] == 0 and gs["malformed"] == 0 and gs["stop_reason"] == "services left"
+
+    record = read_flight_record(log)
+    want = synthetic_record(steps, 0.2)
+    np.testing.assert_array_equal(record.state, want.state)
+    np.testing.assert_array_equal(record.reference, want.reference)
+    np.testing.assert_array_equal(record.rotor_command, want.rotor_command)
+    assert record.status == want.status and record.rotor_bias == -0.1
+    np.testing.assert_array_equal(read_prediction(log, 1, 400000), np.tile(truth_state(400000 * 1e-6), (41, 1)))
+
+    report = subprocess.run([sys.executable, "-m", "quadmpc.cli", "report", str(log), "--json"], env=ENV,
+                            capture_output=True, text=True, check=True)
+    got = json.loads(report.stdout.strip().splitlines()[-1])
+    assert_same_metrics(got, summary(want))
+    assert got["telemetry"]["gaps"] == 0 and got["telemetry"]["malformed"] == 0
+    assert got["fallbacks_by_law"] == {"soft": sum(s == "soft" for s in want.status),
+                                       "lqr": sum(s == "lqr" for s in want.status)}
+    assert [e["event"] for e in got["telemetry"]["service_events"]].count("up") == 2
+    assert [e["event"] for e in got["telemetry"]["service_events"]].count("down") == 2
+    text = subprocess.run([sys.executable, "-m", "quadmpc.cli", "report", str(log)], env=ENV, capture_output=True,
+                          text=True, check=True).stdout
+    assert "telemetry: 0 gaps" in text and "RMS error" in text
+
+
+@pytest.mark.slow
+def test_lost_and_malformed_samples_are_counted(tmp_path):
+    log, counters, gs = flight(tmp_path, "lossy", ["--steps", "20", "--skip", "7", "--skip", "8", "--malformed", "5"])
+    assert gs["malformed"] == 5 and gs["gaps"] == 1 and gs["missing"] == 2
+    conn = sqlite3.connect(log)
+    gaps = conn.execute("SELECT service, topic, first_missing_seq, last_missing_seq, missing, cause FROM gaps").fetchall()
+    reasons = [r for (r,) in conn.execute("SELECT reason FROM malformed")]
+    conn.close()
+    assert gaps == [("autopilot", "control", 7, 8, 2, "lost")]
+    assert len(reasons) == 5 and all("magic" in r or "shorter" in r for r in reasons)
+    record = read_flight_record(log)
+    assert record.n_steps == 18  # the two steps without a control sample are not in the record
+    health = telemetry_health(log)
+    assert health["gaps_by_cause"] == {"lost": {"gaps": 1, "missing": 2}} and health["malformed"] == 5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_without_losing_what_was_received(tmp_path, signum):
+    endpoint = free_endpoint()
+    log = tmp_path / "signal.db"
+    counters = tmp_path / "counters.json"
+    gs = ground_station(log, "--zenoh-listen", endpoint, "--json")
+    src = source("--connect", endpoint, "--steps", "400", "--counters", str(counters))
+    assert src.wait() == 0, src.text
+    gs.signal(signum)  # at once: the writer may still hold a queue
+    assert gs.wait() == 0, gs.text
+    stats = json.loads(gs.stdout.strip().splitlines()[-1])
+    assert stats["stop_reason"] == signal.Signals(signum).name
+    assert stats["received"] == stats["written"]
+    conn = sqlite3.connect(log)
+    rows = sum(conn.execute(f"SELECT COUNT(*) FROM {t.table}").fetchone()[0] for t in TOPIC_LIST)
+    run = conn.execute("SELECT written, stopped_unix_s, stop_reason FROM logger_runs").fetchall()
+    conn.close()
+    assert rows == stats["written"]
+    assert run[0][0] == rows and run[0][1] is not None and run[0][2] == signal.Signals(signum).name
+    # every sample the publishers sent either arrived or shows as a gap; none vanished
+    assert rows + stats["missing"] == published(json.loads(counters.read_text()))
+
+
+@pytest.mark.slow
+def test_killed_and_restarted_mid_flight(tmp_path):
+    endpoint = free_endpoint()
+    log = tmp_path / "restart.db"
+    counters = tmp_path / "counters.json"
+    first = ground_station(log, "--zenoh-listen", endpoint)
+    src = source("--connect", endpoint, "--steps", "50", "--speed", "2.5", "--counters", str(counters))
+    time.sleep(1.5)
+    first.proc.kill()  # no chance to flush: what was committed must survive
+    first.wait()
+    conn = sqlite3.connect(log)
+    before = conn.execute("SELECT seq FROM sitl_truth ORDER BY id").fetchall()
+    before_rows = {t.table: conn.execute(f"SELECT * FROM {t.table}").fetchall() for t in TOPIC_LIST}
+    conn.close()
+    assert len(before) > 10 and [s for (s,) in before] == list(range(len(before)))
+    time.sleep(0.5)
+    second = ground_station(log, "--zenoh-listen", endpoint, "--until-services-leave")
+    assert src.wait() == 0, src.text
+    assert second.wait() == 0, second.text
+
+    conn = sqlite3.connect(log)
+    for table, rows in before_rows.items():  # intact, and still first
+        assert conn.execute(f"SELECT * FROM {table} ORDER BY id LIMIT ?", (len(rows),)).fetchall() == rows
+    runs = conn.execute("SELECT run, stopped_unix_s FROM logger_runs ORDER BY run").fetchall()
+    assert len(runs) == 2 and runs[0][1] is None and runs[1][1] is not None
+    seqs = [s for (s,) in conn.execute("SELECT seq FROM sitl_truth WHERE run = 2 ORDER BY id")]
+    gap = conn.execute("SELECT first_missing_seq, last_missing_seq, missing, cause FROM gaps "
+                       "WHERE service = 'sitl' AND topic = 'truth'").fetchall()
+    total = sum(conn.execute(f"SELECT COUNT(*) FROM {t.table}").fetchone()[0] for t in TOPIC_LIST)
+    missing = conn.execute("SELECT COALESCE(SUM(missing), 0) FROM gaps").fetchone()[0]
+    conn.close()
+    assert seqs and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert gap == [(len(before), seqs[0] - 1, seqs[0] - len(before), "logger down")]
+    assert total + missing == published(json.loads(counters.read_text()))
+    report = json.loads(subprocess.run([sys.executable, "-m", "quadmpc.cli", "report", str(log), "--json"], env=ENV,
+                                       capture_output=True, text=True, check=True).stdout)
+    assert report["telemetry"]["gaps_by_cause"]["logger down"]["missing"] == missing
+    assert report["telemetry"]["logger_killed"] == 1
+
+
+@pytest.mark.slow
+def test_router_in_client_mode_gives_the_same_log_as_peer_to_peer(tmp_path):
+    peer_log, _, _ = flight(tmp_path, "peer", ["--steps", "20"])
+    router_endpoint = free_endpoint()
+    router = Process([sys.executable, str(TESTS / "zenoh_router.py"), router_endpoint], ready="router ready")
+    router.wait_ready()
+    try:
+        client_log, _, gs = flight(tmp_path, "client", ["--steps", "20", "--mode", "client"],
+                                   gs_args=["--zenoh-mode", "client", "--zenoh-connect", router_endpoint],
+                                   endpoint=router_endpoint)
+    finally:
+        router.signal(signal.SIGTERM)
+        assert router.wait() == 0
+    assert gs["gaps"] == 0
+    payload = {t.table: ", ".join(["vehicle", "seq"] + [n for n, _ in t.columns()]) for t in TOPIC_LIST}
+    a, b = sqlite3.connect(peer_log), sqlite3.connect(client_log)
+    try:
+        for table, cols in payload.items():
+            rows_a = a.execute(f"SELECT {cols} FROM {table} ORDER BY seq").fetchall()
+            rows_b = b.execute(f"SELECT {cols} FROM {table} ORDER BY seq").fetchall()
+            assert rows_a == rows_b and rows_a, table
+    finally:
+        a.close()
+        b.close()
+
+
+def test_client_without_router_waits_for_it(tmp_path):
+    """In client mode the ground station does not fail at start when the router is not up yet."""
+    router_endpoint = free_endpoint()
+    log = tmp_path / "wait.db"
+    gs = Process([sys.executable, "-m", "ground_station", "--log", str(log), "--zenoh-mode", "client",
+                  "--zenoh-connect", router_endpoint], ready="ground-station: logging")
+    time.sleep(1.0)
+    assert gs.proc.poll() is None  # still waiting, not crashed
+    router = Process([sys.executable, str(TESTS / "zenoh_router.py"), router_endpoint], ready="router ready")
+    try:
+        router.wait_ready()
+        gs.wait_ready()
+    finally:
+        gs.signal(signal.SIGTERM)
+        gs.wait()
+        router.signal(signal.SIGTERM)
+        router.wait()
+
+
+@pytest.mark.slow
+def test_vehicle_filter_and_several_vehicles(tmp_path):
+    endpoint = free_endpoint()
+    log = tmp_path / "fleet.db"
+    gs = ground_station(log, "--zenoh-listen", endpoint, "--vehicle", "2", "--json")
+    one = source("--connect", endpoint, "--vehicle", "1", "--steps", "5", "--wait-subscriber", "0")
+    two = source("--connect", endpoint, "--vehicle", "2", "--steps", "5")
+    assert one.wait() == 0 and two.wait() == 0
+    gs.signal(signal.SIGTERM)
+    assert gs.wait() == 0
+    conn = sqlite3.connect(log)
+    vehicles = {v for (v,) in conn.execute("SELECT DISTINCT vehicle FROM sitl_truth")}
+    conn.close()
+    assert vehicles == {2}
+    assert read_flight_record(log, vehicle=2).n_steps == 5
+    with pytest.raises(FlightLogError, match="no control steps of vehicle 1"):
+        read_flight_record(log, vehicle=1)
+
+
+@pytest.mark.slow
+def test_export_csv_reads_back_the_same_numbers_and_plot_writes_figures(tmp_path):
+    log, _, _ = flight(tmp_path, "export", ["--steps", "8"])
+    out = tmp_path / "csv"
+    done = subprocess.run([sys.executable, "-m", "quadmpc.cli", "ground-station", "export", str(log), "--format", "csv",
+                           "--out", str(out)], env=ENV, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    with open(out / "sitl_truth.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    conn = sqlite3.connect(log)
+    db = conn.execute("SELECT seq, state_p_x, time_usec FROM sitl_truth ORDER BY id").fetchall()
+    conn.close()
+    assert [(int(r["seq"]), float(r["state_p_x"]), int(r["time_usec"])) for r in rows] == db
+    with open(out / "autopilot_prediction.csv", newline="") as handle:
+        first = next(csv.DictReader(handle))
+    np.testing.assert_array_equal(np.array(json.loads(first["states"])), np.tile(truth_state(0.0), (41, 1)))
+
+    parquet = subprocess.run([sys.executable, "-m", "quadmpc.cli", "ground-station", "export", str(log), "--format",
+                              "parquet", "--out", str(tmp_path / "pq")], env=ENV, capture_output=True, text=True)
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        assert parquet.returncode == 2 and "needs pyarrow" in parquet.stderr
+    else:
+        assert parquet.returncode == 0, parquet.stderr
+        assert pq.read_table(tmp_path / "pq" / "sitl_truth.parquet").column("seq").to_pylist() == [r[0] for r in db]
+
+    figures = subprocess.run([sys.executable, "-m", "quadmpc.cli", "plot", str(log), "--out", str(tmp_path / "fig")],
+                             env=ENV, capture_output=True, text=True)
+    assert figures.returncode == 0, figures.stderr
+    pngs = [Path(p) for p in figures.stdout.split()]
+    assert pngs and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def test_topics_cover_the_architecture_key_space():
+    for service, topic in [("sitl", "truth"), ("autopilot", "control"), ("autopilot", "estimate"),
+                           ("autopilot", "prediction"), ("autopilot", "status"), ("autopilot", "reference")]:
+        assert (service, topic) in TOPICS

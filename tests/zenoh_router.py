@@ -1,0 +1,40 @@
+"""A Zenoh router in Python (mode "router"), standing in for the eclipse/zenoh image in tests.
+
+    python tests/zenoh_router.py ENDPOINT [ENDPOINT ...]
+
+Listens on the given endpoints only, multicast and gossip scouting off; prints "router ready"
+on stderr once listening and runs until SIGTERM or SIGINT, closing its session on the way out.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+
+import zenoh
+
+
+def main(endpoints: list[str]) -> int:
+    if not endpoints:
+        print("usage: zenoh_router.py ENDPOINT [ENDPOINT ...]", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, lambda *_: stop.set())
+    config = zenoh.Config()
+    config.insert_json5("mode", '"router"')
+    config.insert_json5("listen/endpoints", json.dumps(endpoints))
+    config.insert_json5("connect/endpoints", "[]")
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    with zenoh.open(config):
+        print(f"router ready on {endpoints}", file=sys.stderr, flush=True)
+        while not stop.wait(0.2):
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
