@@ -126,3 +126,13 @@ def test_wind_on_x_is_offset_free_only_with_the_x_estimator(config):
     assert abs(without.state[-1, I_X]) > 1e-2
     # d is a force per unit mass on x (m/s^2): 2 N / 8 kg.
     assert with_x.disturbance_estimate[-1, 0] == pytest.approx(0.25, abs=1e-3)
+
+
+def test_design_figures_are_written(config, tmp_path):
+    from autopilot.design_figures import write_design_figures
+
+    paths = write_design_figures(config, tmp_path)
+    assert {p.name for p in paths} >= {"terminal_set_x.png", "terminal_set_z.png", "subsystems_regulation.png",
+                                       "subsystems_tracking.png"}
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
