@@ -135,19 +135,27 @@ def inputs_figure(record: FlightRecord, path: Path) -> Path:
 
 
 def disturbance_figure(record: FlightRecord, path: Path) -> Path | None:
-    """The disturbance estimate against the true rotor bias (in z-input units it is the bias itself)."""
+    """The disturbance estimates against the truth the plant knows.
+
+    On z and yaw the estimate is in subsystem-input units, so on z the true value is the rotor
+    bias itself; on x and y the estimator models a force, so d is an acceleration (m/s^2).
+    """
     if record.disturbance_estimate is None or not np.any(np.isfinite(record.disturbance_estimate)):
         return None
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(10, 3.5))
-    for j, name in enumerate(DISTURBANCE_AXES):
-        if np.any(np.isfinite(record.disturbance_estimate[:, j])):
-            ax.plot(record.t_s, record.disturbance_estimate[:, j], label=f"estimate d_{name}")
-    ax.axhline(record.rotor_bias, color="k", ls="--", lw=1.0, label="true rotor bias (d_z)")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("disturbance [input units]")
-    ax.legend(fontsize=8)
-    ax.grid(True, alpha=0.3)
+    estimated = [j for j in range(4) if np.any(np.isfinite(record.disturbance_estimate[:, j]))]
+    fig, axes = plt.subplots(len(estimated), 1, figsize=(10, 2.4 * len(estimated) + 0.8), sharex=True,
+                             squeeze=False)
+    units = {"x": "m/s^2", "y": "m/s^2", "z": "input units", "yaw": "input units"}
+    for ax, j in zip(axes[:, 0], estimated):
+        name = DISTURBANCE_AXES[j]
+        ax.plot(record.t_s, record.disturbance_estimate[:, j], label=f"estimate d_{name}")
+        if name == "z":
+            ax.axhline(record.rotor_bias, color="k", ls="--", lw=1.0, label="true d_z (rotor bias)")
+        ax.set_ylabel(f"d_{name} [{units[name]}]")
+        ax.legend(fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle(_title(record))
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -54,6 +54,12 @@ def run(args: argparse.Namespace) -> int:
         from quadmpc.figures import write_flight_figures
 
         written = write_flight_figures(record, args.out)
+        if record.controller in ("lmpc", "offset-free"):
+            # The design figures (terminal sets, subsystem responses: the report's 2-7) belong
+            # to the linear controllers' design, not to one flight.
+            from autopilot.design_figures import write_design_figures
+
+            written += write_design_figures(config, args.out)
         summary["figures"] = args.out
         summary["figure_files"] = [str(p) for p in written]
     if args.json:
