@@ -176,35 +176,34 @@ class NmpcSettings:
     q_yaw: float = 1.0
     r: float = 4.0
     input_penalty: Literal["deviation", "total-thrust"] = "deviation"
-    """deviation: r |u - u_s|^2; total-thrust: the authors' r (u1+u2+u3+u4)^2 (pulls z low)."""
+    """deviation: r |u - u_s|^2; total-thrust: the authors' r (u1+u2+u3+u4)^2 (pulls thrust low at the
+    end of the horizon; leaves the moments unpenalised, which makes the QP ill-conditioned for OSQP)."""
     terminal_weight: float = 1.0
     """The state cost on the last node x_N, as a multiple of the stage weights (0 = the authors' sum over
     i = 0..N-1, where x_0 is given; 1 = a plain sum over x_1..x_N)."""
     sqp_iterations: int = 1
     """SQP iterations per control step (1 = real-time iteration)."""
-    max_sqp_iterations: int = 4
-    """More iterations while the input step |du|_inf exceeds sqp_step_tolerance (transients)."""
+    max_sqp_iterations: int = 1
+    """Up to this many iterations while the input step |du|_inf exceeds sqp_step_tolerance (1 = a pure
+    real-time iteration; more converge transients within the step at a higher p99)."""
     sqp_step_tolerance: float = 0.02
     """|du|_inf (rotor command units) below which an iteration counts as converged."""
     cold_start_iterations: int = 30
     """Iterations allowed on the first step (no previous solution to shift)."""
     cold_start_turn_s: float = 4.0
     """The cold-start guess turns roll and pitch to upright (nearest 2 pi multiple) over this time."""
-    hessian: Literal["gauss-newton", "exact"] = "gauss-newton"
+    hessian: Literal["auto", "gauss-newton", "exact"] = "auto"
     """gauss-newton: the cost Hessian (P constant); exact: plus the dynamics' curvature weighted by the
-    QP multipliers, convexified per stage (P updated every iteration; about 4 ms more per iteration)."""
+    QP multipliers, convexified per stage (P updated; about 4 ms more per iteration); auto: exact on a
+    cold start and after an iteration whose input step exceeded exact_hessian_step, else Gauss-Newton."""
+    exact_hessian_step: float = 0.1
+    """auto: |du|_inf (rotor command units) above which the next iteration uses the exact Hessian."""
     rk4_substeps: int = 1
     """RK4 steps per Ts in the prediction model (1 = the report's RK4 over Ts)."""
     regularisation: float = 1e-4
     """Levenberg-Marquardt weight on |dz|^2 added to the Gauss-Newton Hessian (keeps P positive definite)."""
-    reference_reach_m: float = 1e9
-    """The position target is moved to at most this far from the vehicle (a reference governor)."""
     trust_region_rad: float = 0.5
     """Largest roll or pitch change of the trajectory in one SQP step (a box trust region)."""
-    trust_region_input: float = 1.5
-    """Largest change of any rotor command of the trajectory in one SQP step."""
-    line_search_steps: int = 8
-    """Backtracking halvings on the l1 merit per SQP step (0 = always the full Gauss-Newton step)."""
     yaw_wrap: Literal["nearest", "none"] = "nearest"
     """nearest: aim at the copy of the yaw reference (mod 2 pi) nearest the measured yaw; none: as given."""
     divergence_bound: float = 1e4
@@ -238,13 +237,12 @@ class NmpcSettings:
         _require(self.cold_start_iterations >= 1, "cold_start_iterations", "must be >= 1",
                  self.cold_start_iterations)
         _require(self.cold_start_turn_s > 0, "cold_start_turn_s", "must be > 0", self.cold_start_turn_s)
-        _require(self.hessian in ("gauss-newton", "exact"), "hessian", "must be gauss-newton or exact", self.hessian)
+        _require(self.hessian in ("auto", "gauss-newton", "exact"), "hessian",
+                 "must be auto, gauss-newton or exact", self.hessian)
+        _require(self.exact_hessian_step >= 0, "exact_hessian_step", "must be >= 0", self.exact_hessian_step)
         _require(self.rk4_substeps >= 1, "rk4_substeps", "must be >= 1", self.rk4_substeps)
         _require(self.regularisation > 0, "regularisation", "must be > 0", self.regularisation)
-        _require(self.reference_reach_m > 0, "reference_reach_m", "must be > 0", self.reference_reach_m)
         _require(self.trust_region_rad > 0, "trust_region_rad", "must be > 0", self.trust_region_rad)
-        _require(self.trust_region_input > 0, "trust_region_input", "must be > 0", self.trust_region_input)
-        _require(self.line_search_steps >= 0, "line_search_steps", "must be >= 0", self.line_search_steps)
         _require(self.yaw_wrap in ("nearest", "none"), "yaw_wrap", "must be nearest or none", self.yaw_wrap)
         _require(self.divergence_bound > 0, "divergence_bound", "must be > 0", self.divergence_bound)
         _require(self.divergence_growth > 1, "divergence_growth", "must be > 1", self.divergence_growth)
