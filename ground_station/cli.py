@@ -4,7 +4,8 @@
     quadmpc ground-station export LOG --format csv|parquet [--out DIR]
 
 Logging runs until SIGTERM or SIGINT (or, with --until-services-leave, until every service that
-came up has left); either way everything received is written before the process exits.
+came up has left); either way it keeps taking samples until none has arrived for 0.2 s (at most
+2 s more), and everything received is written before the process exits.
 """
 
 from __future__ import annotations
@@ -106,6 +107,9 @@ def run_logger(args: argparse.Namespace) -> int:
             while not stop.wait(0.5):
                 pass
             reason = received_signal[0] if received_signal else "stopped"
+            # Samples a service sent just before it exited may still be on their way (socket
+            # buffers, Zenoh's queues): take what keeps arriving, briefly, before closing.
+            logger.wait_for_quiet(0.2, 2.0)
     finally:
         stats = logger.stop(reason)
         for s, handler in previous.items():

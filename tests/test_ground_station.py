@@ -45,9 +45,9 @@ def free_endpoint() -> str:
 class Process:
     """A child process whose stderr is collected line by line (so a pipe never fills)."""
 
-    def __init__(self, args: list[str], ready: str | None = None) -> None:
-        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
-                                     cwd=str(ROOT))
+    def __init__(self, args: list[str], ready: str | None = None, env: dict[str, str] | None = None) -> None:
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=ENV if env is None else env, cwd=str(ROOT))
         self.lines: list[str] = []
         self.stdout = ""
         self._ready = threading.Event()

@@ -1,0 +1,38 @@
+# One image for the three quadmpc services (sitl, autopilot, ground-station); docker-compose.yml
+# runs each with its own command. Debian-based Python; the package and its dependencies only.
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /opt/quadmpc
+# Dependencies first, so editing the code does not reinstall them.
+COPY pyproject.toml README.md ./
+RUN python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); print('\n'.join(d['project']['dependencies']))" \
+        > /tmp/requirements.txt \
+    && pip install -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+COPY quadmpc ./quadmpc
+COPY sitl ./sitl
+COPY autopilot ./autopilot
+COPY ground_station ./ground_station
+COPY bench ./bench
+RUN pip install --no-deps . \
+    && useradd --create-home --uid 1000 quadmpc \
+    && mkdir -p /data && chown quadmpc /data
+
+# Inside the compose network the ground-control links send to the Docker host, where
+# QGroundControl (14550) and MAVSDK (14540) listen as they do for a local PX4 SITL.
+RUN mkdir -p /etc/quadmpc && printf '%s\n' \
+        '# quadmpc settings for docker-compose (see README, Configuration)' \
+        '[link]' \
+        'gcs_host = "host.docker.internal"' \
+        'api_host = "host.docker.internal"' \
+        > /etc/quadmpc/compose.toml
+
+USER quadmpc
+WORKDIR /data
+VOLUME ["/data"]
+CMD ["quadmpc", "--help"]
