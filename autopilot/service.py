@@ -1,0 +1,440 @@
+"""The autopilot process: the simulator link around the `Autopilot` core.
+
+`Autopilot` is the flight software without the wire: it holds the mode, the armed state and the
+reference source, runs the controller at Ts on the states it is given and says what the rotors
+should do. It has no sockets or clocks (wall-time measurements are passed in by the shell), so
+the ground-control link (issue 8) can drive it from its own files through `arm`, `disarm` and
+`fly_reference`, and tests can drive it in-process.
+
+`AutopilotService` owns the simulator-link socket: it sends a HEARTBEAT every second (which is
+also how the simulator learns where to send), decodes each HIL_STATE through the one frames
+module, answers every state with the current command, re-sends the same answer to a re-sent
+state, and rejects (and counts) states with NaN or infinite fields, states whose time does not
+increase, and messages from another system id. A state whose time jumps back by more than
+RESTART_BACKSTEP_US (or back to 0) is a simulator restart: the controller is reset and the
+schedule starts again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from autopilot.controller import ControlStep, Controller
+from autopilot.hil_link import actuator_controls_message, autopilot_heartbeat, course_state, hil_state_fields
+from quadmpc.config import Config
+from quadmpc.flight_record import DISTURBANCE_AXES
+from quadmpc.mavlink_transport import AUTOPILOT_COMPONENT_ID, Address, UdpMavlinkEndpoint
+from quadmpc.scenarios import Reference
+from quadmpc.vehicle import N_ROTORS, N_STATES, FloatArray
+
+RESTART_BACKSTEP_US = 1_000_000
+"""A HIL_STATE more than this far back in time (or at time 0) means the simulator restarted."""
+HEARTBEAT_PERIOD_S = 1.0
+SUBSYSTEM_STATUS_CODE = {"optimal": 0, "soft": 1, "lqr": 2, "shifted": 3, "hover": 4}
+"""The telemetry schema's codes of a subsystem's law."""
+
+ReferenceSource = Callable[[float], Reference]
+"""Simulated time (s) -> reference."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the autopilot answers to one state."""
+
+    rotor_command: FloatArray
+    armed: bool
+    step: ControlStep | None
+    """The control step taken at this state (None between control instants and while disarmed)."""
+    reference: Reference | None
+
+
+class Autopilot:
+    """Mode, armed state, reference and the control schedule around one Controller.
+
+    States arrive with their simulated time in integer microseconds; a control step is taken at the
+    first state at or after each control instant (every Ts from the first state flown), and its
+    command is held until the next one.
+    """
+
+    def __init__(self, controller: Controller, sample_time_s: float, hover_command: FloatArray) -> None:
+        self.controller = controller
+        self.sample_time_us = int(round(sample_time_s * 1e6))
+        self.hover_command = np.asarray(hover_command, dtype=float)
+        self.armed = False
+        self.mode = "standby"
+        self.reference_source: ReferenceSource | None = None
+        self.command = np.zeros(N_ROTORS)
+        self.next_control_us: int | None = None
+        self.resets = 0
+
+    def arm(self) -> None:
+        if not self.armed:
+            self.armed = True
+            self.next_control_us = None
+
+    def disarm(self) -> None:
+        self.armed = False
+        self.mode = "standby"
+        self.command = np.zeros(N_ROTORS)
+
+    def fly_reference(self, source: ReferenceSource, mode: str = "mission") -> None:
+        """Track `source` from the next state on (it replaces any previous reference)."""
+        self.reference_source = source
+        self.mode = mode
+        self.next_control_us = None
+
+    def reset(self) -> None:
+        """Forget the controller's history and the schedule (after a simulator restart)."""
+        self.controller.reset()
+        self.next_control_us = None
+        self.command = self.hover_command.copy() if self.armed else np.zeros(N_ROTORS)
+        self.resets += 1
+
+    def on_state(self, time_usec: int, measured_state: FloatArray) -> Decision:
+        """The command to answer a state measured at time_usec (us of simulated time)."""
+        if not self.armed or self.reference_source is None:
+            return Decision(np.zeros(N_ROTORS) if not self.armed else self.command, self.armed, None, None)
+        if self.next_control_us is not None and time_usec < self.next_control_us:
+            return Decision(self.command, True, None, None)
+        t_s = time_usec * 1e-6
+        reference = self.reference_source(t_s)
+        step = self.controller.step(t_s, measured_state, reference)
+        self.command = np.asarray(step.rotor_command, dtype=float).copy()
+        self.next_control_us = time_usec + self.sample_time_us
+        return Decision(self.command, True, step, reference)
+
+
+@dataclass
+class AutopilotCounters:
+    states: int = 0
+    repeated_states: int = 0
+    """The same state again (the simulator re-sent it): answered again with the same command."""
+    invalid_states: int = 0
+    """HIL_STATE with NaN or infinite fields, ignored."""
+    non_increasing_states: int = 0
+    """HIL_STATE older than the last one (but not a restart), ignored."""
+    simulator_restarts: int = 0
+    superseded_states: int = 0
+    """States that a newer one overtook while the autopilot was busy: not answered."""
+    control_steps: int = 0
+    fallbacks: int = 0
+
+
+@dataclass
+class AutopilotRecord:
+    """One row per control step."""
+
+    time_usec: list[int] = field(default_factory=list)
+    reference: list[FloatArray] = field(default_factory=list)
+    rotor_command: list[FloatArray] = field(default_factory=list)
+    step_wall_s: list[float] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    measured: list[FloatArray] = field(default_factory=list)
+    estimate: list[FloatArray] = field(default_factory=list)
+    disturbance_estimate: list[FloatArray] = field(default_factory=list)
+    subsystem_inputs: list[FloatArray] = field(default_factory=list)
+    target_state: list[FloatArray] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)
+
+    def add(self, time_usec: int, measured: FloatArray, decision: Decision, wall_s: float) -> None:
+        step = decision.step
+        assert step is not None and decision.reference is not None
+        self.time_usec.append(time_usec)
+        self.reference.append(decision.reference.as_vector())
+        self.rotor_command.append(np.asarray(step.rotor_command, dtype=float))
+        self.step_wall_s.append(wall_s)
+        self.iterations.append(int(step.iterations))
+        self.status.append(str(step.status))
+        self.measured.append(np.asarray(measured, dtype=float))
+        nan12 = np.full(N_STATES, np.nan)
+        self.estimate.append(nan12 if step.state_estimate is None else np.asarray(step.state_estimate, dtype=float))
+        self.target_state.append(nan12 if step.target_state is None else np.asarray(step.target_state, dtype=float))
+        self.disturbance_estimate.append(np.array([step.disturbance_estimate.get(a, np.nan) for a in DISTURBANCE_AXES]))
+        self.subsystem_inputs.append(np.array([step.subsystem_inputs.get(a, np.nan) for a in DISTURBANCE_AXES]))
+
+    def save(self, path: str | Path, counters: dict[str, int], controller: str) -> None:
+        n = len(self.time_usec)
+
+        def rows(values: list[FloatArray], width: int) -> np.ndarray:
+            return np.asarray(values, dtype=float).reshape(n, width)
+
+        arrays: dict[str, Any] = {
+            "controller": np.asarray(controller),
+            "time_usec": np.asarray(self.time_usec, dtype=np.int64),
+            "reference": rows(self.reference, 4),
+            "rotor_command": rows(self.rotor_command, N_ROTORS),
+            "step_wall_s": np.asarray(self.step_wall_s, dtype=float),
+            "iterations": np.asarray(self.iterations, dtype=float),
+            "status": np.asarray(self.status, dtype=str),
+            "measured": rows(self.measured, N_STATES),
+            "estimate": rows(self.estimate, N_STATES),
+            "target_state": rows(self.target_state, N_STATES),
+            "disturbance_estimate": rows(self.disturbance_estimate, 4),
+            "subsystem_inputs": rows(self.subsystem_inputs, 4),
+            "events": np.asarray(self.events, dtype=str),
+        }
+        for name, value in counters.items():
+            arrays[f"counter_{name}"] = np.asarray(value)
+        np.savez(path, **arrays)
+
+
+@dataclass(frozen=True)
+class AutopilotOptions:
+    scenario: str | None = None
+    """Arm and fly this scenario's reference; None: wait disarmed."""
+    target: tuple[float, float, float, float] | None = None
+    lockstep: bool = True
+    sim_host: str = "127.0.0.1"
+    sim_port: int = 4560
+    bind_host: str = "127.0.0.1"
+    bind_port: int = 0
+    record_path: str | None = None
+    telemetry: bool = True
+    """Publish control, estimate, reference, prediction and status on Zenoh when available."""
+
+
+class StopRequested(Exception):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopFlag:
+    """SIGINT/SIGTERM as a flag, raised as StopRequested only while waiting on the socket or when
+    checked, so a record is never left half-written."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.waiting = False
+
+    def handler(self, signum: int, _frame: Any) -> None:
+        self.signum = signum
+        if self.waiting:
+            raise StopRequested(signum)
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise StopRequested(self.signum)
+
+
+class AutopilotService:
+    """The simulator-link shell around an Autopilot."""
+
+    def __init__(self, config: Config, autopilot: Autopilot, controller_name: str, options: AutopilotOptions,
+                 err: TextIO = sys.stderr) -> None:
+        self.config = config
+        self.core = autopilot
+        self.controller_name = controller_name
+        self.options = options
+        self.err = err
+        self.system_id = config.link.system_id
+        self.home = config.link.home
+        self.link = UdpMavlinkEndpoint(options.bind_host, options.bind_port, self.system_id, AUTOPILOT_COMPONENT_ID)
+        self.sim_address: Address = (options.sim_host, options.sim_port)
+        self.counters = AutopilotCounters()
+        self.record = AutopilotRecord()
+        self.last_time_usec: int | None = None
+        self.last_answer: bytes | None = None
+        self.previous_state: FloatArray | None = None
+        self.next_heartbeat = 0.0
+        self.telemetry = _open_telemetry(config, "autopilot") if options.telemetry else None
+        self.stop = StopFlag()
+
+    def log(self, text: str) -> None:
+        self.record.events.append(text)
+        print(f"autopilot: {text}", file=self.err, flush=True)
+
+    def _heartbeat_if_due(self, now: float) -> None:
+        if now >= self.next_heartbeat:
+            self.link.send_to(autopilot_heartbeat(self.core.armed), self.sim_address)
+            self.next_heartbeat = now + HEARTBEAT_PERIOD_S
+
+    def handle_state(self, message: Any, sender: Address) -> None:
+        """Answer one HIL_STATE (or refuse it, counted)."""
+        try:
+            fields = hil_state_fields(message)
+        except ValueError as exc:
+            self.counters.invalid_states += 1
+            if self.counters.invalid_states <= 3:
+                self.log(f"ignored HIL_STATE: {exc}")
+            return
+        t_us = int(fields.time_usec)
+        last = self.last_time_usec
+        if last is not None and t_us == last and self.last_answer is not None:
+            self.counters.repeated_states += 1
+            self.link.send_frame(self.last_answer, sender)
+            return
+        if last is not None and t_us <= last:
+            if t_us == 0 or t_us < last - RESTART_BACKSTEP_US:
+                self.counters.simulator_restarts += 1
+                self.log(f"simulator restart (time {last * 1e-6:.3f} s -> {t_us * 1e-6:.3f} s): controller reset")
+                self.core.reset()
+                self.previous_state = None
+            else:
+                self.counters.non_increasing_states += 1
+                return
+        self.counters.states += 1
+        self.last_time_usec = t_us
+        state = course_state(fields, self.home, self.previous_state)
+        self.previous_state = state
+        tic = time.perf_counter()
+        decision = self.core.on_state(t_us, state)
+        wall = time.perf_counter() - tic
+        frame = self.link.pack(actuator_controls_message(t_us, decision.rotor_command, decision.armed,
+                                                         self.options.lockstep))
+        self.last_answer = frame
+        self.link.send_frame(frame, sender)
+        if decision.step is not None:
+            self.counters.control_steps += 1
+            if decision.step.fallback:
+                self.counters.fallbacks += 1
+            self.record.add(t_us, state, decision, wall)
+            self._publish(t_us, state, decision, wall)
+
+    def _publish(self, t_us: int, state: FloatArray, decision: Decision, wall_s: float) -> None:
+        """Telemetry (quadmpc.telemetry schema), after the answer has left so it never delays it.
+
+        The publisher never blocks and counts a payload it refuses; any other failure turns
+        telemetry off for the rest of the run rather than touching the control loop.
+        """
+        if self.telemetry is None:
+            return
+        step = decision.step
+        assert step is not None and decision.reference is not None
+        t_s = t_us * 1e-6
+        try:
+            publish = self.telemetry.publish
+            publish("control", {
+                "time_usec": t_us, "t_s": t_s, "rotor_command": np.asarray(step.rotor_command, dtype=float),
+                "subsystem_inputs": dict(step.subsystem_inputs), "status": str(step.status),
+                "subsystem_status": {a: SUBSYSTEM_STATUS_CODE[s] for a, s in step.subsystem_status.items()},
+                "iterations": int(step.iterations), "solve_time_s": float(step.solve_time_s),
+                "step_time_s": wall_s, "deadline_missed": wall_s > self.core.sample_time_us * 1e-6,
+                "fallback": bool(step.fallback)})
+            estimate = state if step.state_estimate is None else np.asarray(step.state_estimate, dtype=float)
+            publish("estimate", {"time_usec": t_us, "t_s": t_s, "state": estimate,
+                                 "disturbance": dict(step.disturbance_estimate)})
+            publish("reference", {"time_usec": t_us, "t_s": t_s,
+                                  "position": np.asarray(decision.reference.position_m, dtype=float),
+                                  "yaw": float(decision.reference.yaw_rad),
+                                  "target_state": None if step.target_state is None
+                                  else np.asarray(step.target_state, dtype=float)})
+            publish("prediction", {"time_usec": t_us, "t_s": t_s, "states": step.predicted_states})
+            link = self.link.counters
+            publish("status", {
+                "time_usec": t_us, "t_s": t_s, "mode": self.core.mode, "armed": self.core.armed,
+                "controller": self.controller_name, "scenario": self.options.scenario or "",
+                "clock": "lockstep" if self.options.lockstep else "realtime",
+                "sample_time_s": self.core.sample_time_us * 1e-6, "link_ok": True, "link_age_s": 0.0,
+                "states_received": self.counters.states, "actuators_sent": link.sent,
+                "bad_packets": link.dropped + link.unexpected_system + self.counters.invalid_states,
+                "deadline_misses": 0, "telemetry_drops": int(self.telemetry.drops)})
+        except Exception as exc:  # noqa: BLE001 - telemetry must never stop the control loop
+            self.log(f"telemetry off after an error: {type(exc).__name__}: {exc}")
+            self.telemetry = None
+
+    def poll(self) -> None:
+        """Handle what is waiting. Of several states waiting at once only the newest is answered
+        (in real time an answer to an old state is too late to matter; in lockstep only one state
+        is ever outstanding)."""
+        newest: tuple[Any, Address] | None = None
+        for message, sender in self.link.receive():
+            if message.get_srcSystem() != self.system_id:
+                self.link.counters.unexpected_system += 1
+                continue
+            if message.get_type() == "HIL_STATE":
+                if newest is not None:
+                    self.counters.superseded_states += 1
+                newest = (message, sender)
+        if newest is not None:
+            self.handle_state(*newest)
+
+    def run(self) -> None:
+        while True:
+            now = time.monotonic()
+            self._heartbeat_if_due(now)
+            self.stop.check()
+            self.stop.waiting = True
+            try:
+                self.link.wait_readable(max(0.0, self.next_heartbeat - time.monotonic()))
+            finally:
+                self.stop.waiting = False
+            self.poll()
+
+    def all_counters(self) -> dict[str, int]:
+        merged = {f"link_{k}": v for k, v in self.link.counters.as_dict().items()}
+        merged.update(dataclasses.asdict(self.counters))
+        merged["controller_resets"] = self.core.resets
+        return merged
+
+    def close(self) -> None:
+        self.link.close()
+        if self.telemetry is not None:
+            self.telemetry.close()
+
+
+def _open_telemetry(config: Config, service: str) -> Any:
+    """The Zenoh telemetry publisher when quadmpc.telemetry is built and Zenoh opens, else None."""
+    try:
+        from quadmpc.telemetry import TelemetryPublisher
+    except ImportError:
+        return None
+    try:
+        return TelemetryPublisher(config.zenoh, config.link.system_id, service)
+    except Exception as exc:  # noqa: BLE001 - no telemetry is better than no flight
+        print(f"{service}: telemetry off ({type(exc).__name__}: {exc})", file=sys.stderr, flush=True)
+        return None
+
+
+def build_autopilot(config: Config, controller_name: str, scenario: str | None,
+                    target: tuple[float, float, float, float] | None = None) -> Autopilot:
+    """An Autopilot with the named controller; armed on the scenario's reference when one is given."""
+    from autopilot.controllers import make_controller
+    from quadmpc.scenarios import make_scenario
+    from quadmpc.vehicle import hover_trim
+
+    controller = make_controller(controller_name, config)
+    core = Autopilot(controller, config.autopilot.sample_time_s,
+                     np.full(N_ROTORS, hover_trim(config.vehicle)))
+    if scenario is not None:
+        core.fly_reference(make_scenario(scenario, target).reference)
+        core.arm()
+    return core
+
+
+def run_autopilot(config: Config, options: AutopilotOptions, controller_name: str | None = None,
+                  err: TextIO = sys.stderr) -> int:
+    """Run until SIGINT or SIGTERM (the normal way to end: exit code 0 after writing the record)."""
+    name = controller_name or config.autopilot.controller
+    core = build_autopilot(config, name, options.scenario, options.target)
+    service = AutopilotService(config, core, name, options, err)
+    host, port = service.link.address
+    print(f"autopilot: {name} at udp:{host}:{port} -> simulator udp:{options.sim_host}:{options.sim_port}"
+          f" (system id {service.system_id}, {'armed on ' + options.scenario if options.scenario else 'disarmed, waiting'})",
+          file=err, flush=True)
+
+    previous = {s: signal.signal(s, service.stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.run()
+    except StopRequested as exc:
+        service.log(f"stopped by {exc} after {service.counters.control_steps} control steps")
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        counters = service.all_counters()
+        if options.record_path:
+            service.record.save(options.record_path, counters, name)
+        print(f"autopilot: counters {({k: v for k, v in counters.items() if v})}", file=err, flush=True)
+        service.close()
+    return 0
