@@ -39,12 +39,15 @@ import osqp
 import scipy.sparse as sp
 
 from autopilot.controller import ControlStep, StepStatus
-from quadmpc.config import Config, NmpcSettings
+from autopilot.estimator import SubsystemEstimator
+from quadmpc.config import Config, EstimatorSettings, NmpcSettings
+from quadmpc.linearisation import decompose
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import (
     I_ALPHA,
     I_BETA,
     I_GAMMA,
+    I_VZ,
     I_X,
     I_Y,
     I_Z,
@@ -381,9 +384,13 @@ class MultipleShootingQp:
         return sp.csc_matrix((a_values, self._a_indices.copy(), self._a_indptr.copy()),
                              shape=(self.n_con, self.n_var))
 
-    def vectors(self, x_bar: FloatArray, u_bar: FloatArray, x_next: FloatArray,
-                x_measured: FloatArray, x_reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """q, l, u of the QP linearised along (x_bar (N+1, 12), u_bar (N, 4)); x_next = F(x_bar_k, u_bar_k)."""
+    def vectors(self, x_bar: FloatArray, u_bar: FloatArray, x_next: FloatArray, x_measured: FloatArray,
+                x_reference: FloatArray, input_bounds: tuple[float, float] | None = None
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """q, l, u of the QP linearised along (x_bar (N+1, 12), u_bar (N, 4)); x_next = F(x_bar_k, u_bar_k).
+
+        `input_bounds` are the bounds on the rotor thrust the model applies (default: the rotor bounds).
+        """
         s = self.settings
         q_x = 2.0 * self.node_weight[:, None] * self.q_state[None, :] * (x_bar - x_reference[None, :])
         if s.input_penalty == "deviation":
@@ -393,8 +400,9 @@ class MultipleShootingQp:
         q = np.concatenate([q_x.ravel(), q_u.ravel()])
         gaps = x_next - x_bar[1:]
         eq = np.concatenate([x_measured - x_bar[0], gaps.ravel()])
-        lo = (self.params.rotor_min - u_bar).ravel()
-        hi = (self.params.rotor_max - u_bar).ravel()
+        u_min, u_max = input_bounds or (self.params.rotor_min, self.params.rotor_max)
+        lo = (u_min - u_bar).ravel()
+        hi = (u_max - u_bar).ravel()
         trust = np.full(self.n_trust, s.trust_region_rad)
         return q, np.concatenate([eq, lo, -trust]), np.concatenate([eq, hi, trust])
 
@@ -418,7 +426,7 @@ class NonlinearMpc:
     name = "nmpc"
 
     def __init__(self, params: VehicleParams | None = None, settings: NmpcSettings | None = None,
-                 sample_time_s: float = 0.2) -> None:
+                 sample_time_s: float = 0.2, estimator_settings: EstimatorSettings | None = None) -> None:
         self.params = params or VehicleParams()
         self.settings = settings or NmpcSettings()
         self.settings.validate()
@@ -435,16 +443,69 @@ class NonlinearMpc:
                          max_iter=self.settings.max_iter, check_termination=self.settings.check_termination,
                          polishing=False, warm_starting=True, verbose=False)
         self._p_is_base = True
+        self._bias_estimator = self._make_bias_estimator(estimator_settings)
         self.last_failure: str | None = None
         """Why the last fallback happened (None after a nominal step)."""
         self.reset()
 
+    def _make_bias_estimator(self, est: EstimatorSettings | None) -> SubsystemEstimator | None:
+        if not self.settings.offset_free:
+            return None
+        est = est or EstimatorSettings()
+        z = decompose(self.params, self.sample_time_s)["z"]
+        return SubsystemEstimator(z, z.B.copy(), kind=est.kind, process_noise_state=est.process_noise_state,
+                                  process_noise_disturbance=est.process_noise_disturbance,
+                                  measurement_noise=est.measurement_noise,
+                                  initial_disturbance_variance=est.initial_disturbance_variance,
+                                  observer_poles=est.observer_poles)
+
     def reset(self) -> None:
-        """Forget the previous solution: the next step starts cold."""
+        """Forget the previous solution and the bias estimate: the next step starts cold."""
         self._plan: _Plan | None = None
         self._last_t: float | None = None
         self._far = False
         self._shifted_steps = 0
+        self._bias = 0.0
+        self._bias_filter_running = False
+        self._last_command: FloatArray | None = None
+        if self._bias_estimator is not None:
+            self._bias_estimator.reset()
+
+    # ---------------------------------------------------------------- the rotor bias
+
+    def _applied_bounds(self) -> tuple[float, float]:
+        """Bounds on the thrust the model applies, u + d: the command stays in the rotor bounds too."""
+        p = self.params
+        return max(p.rotor_min, p.rotor_min + self._bias), min(p.rotor_max, p.rotor_max + self._bias)
+
+    def _command(self, applied: FloatArray) -> FloatArray:
+        """The rotor command that applies `applied` once the plant adds the estimated bias."""
+        return np.clip(applied - self._bias, self.params.rotor_min, self.params.rotor_max)
+
+    def _disturbance_report(self) -> dict[str, float]:
+        return {"z": self._bias} if self._bias_estimator is not None else {}
+
+    def _update_bias(self, measured: FloatArray) -> None:
+        """Offset-free: the common rotor bias from the z subsystem's Kalman filter (autopilot.estimator).
+
+        Its model is the linear z subsystem at hover, so it only runs while the vehicle is near
+        upright; tilted beyond `bias_tilt_limit_rad` the estimate is held and the filter restarts later.
+        """
+        estimator = self._bias_estimator
+        if estimator is None:
+            return
+        upright = math.cos(measured[I_ALPHA]) * math.cos(measured[I_BETA])
+        if upright < math.cos(self.settings.bias_tilt_limit_rad):
+            estimator.reset()
+            self._bias_filter_running = False
+            return
+        # The z subsystem's input is v = t_z . (u - u_s) / |t_z|^2 with t_z = (1, 1, 1, 1).
+        previous = 0.0 if self._last_command is None else float(np.mean(self._last_command - self.u_trim))
+        estimate = estimator.update(measured[[I_VZ, I_Z]], previous)
+        # A (re)started filter's first answer is its prior d = 0, not news: keep the held estimate.
+        if self._bias_filter_running and np.isfinite(estimate.disturbance):
+            self._bias = float(np.clip(estimate.disturbance, -self.settings.max_bias, self.settings.max_bias))
+        self._bias_filter_running = True
 
     # ---------------------------------------------------------------- guesses
 
@@ -547,12 +608,13 @@ class NonlinearMpc:
                        exact_hessian: bool) -> tuple[_Plan, float, int, float] | str:
         """One Gauss-Newton step from `plan`. Returns (new plan, |du|_inf, OSQP iterations, solve s) or a failure text."""
         s = self.settings
-        u_lin = np.clip(plan.u, self.params.rotor_min, self.params.rotor_max)
+        bounds = self._applied_bounds()
+        u_lin = np.clip(plan.u, *bounds)
         x_next, a_step, b_step = rk4_step(self.params, plan.x[:-1], u_lin, self.sample_time_s, s.rk4_substeps)
         if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(a_step)) and np.all(np.isfinite(b_step))):
             return "non-finite linearisation"
         plan_lin = _Plan(plan.x, u_lin, plan.y)
-        q, lo, hi = self.qp.vectors(plan_lin.x, plan_lin.u, x_next, measured, target)
+        q, lo, hi = self.qp.vectors(plan_lin.x, plan_lin.u, x_next, measured, target, bounds)
         updates = {"q": q, "l": lo, "u": hi, "Ax": self.qp.constraint_values(a_step, b_step)}
         if exact_hessian and warm_y is not None:
             curvature = self._lagrangian_curvature(plan_lin.x, plan_lin.u, a_step, b_step, warm_y)
@@ -578,7 +640,7 @@ class NonlinearMpc:
         dx = dz[:self.qp.n_x].reshape(s.horizon + 1, NX)
         du = dz[self.qp.n_x:].reshape(s.horizon, NU)
         new = _Plan(x=plan_lin.x + dx,
-                    u=np.clip(plan_lin.u + du, self.params.rotor_min, self.params.rotor_max),
+                    u=np.clip(plan_lin.u + du, *bounds),
                     y=np.array(result.y, dtype=float))
         if np.max(np.abs(new.x)) > s.divergence_bound:
             return "predicted states beyond divergence_bound"
@@ -630,6 +692,7 @@ class NonlinearMpc:
         s = self.settings
         if measured.shape != (NX,) or not np.all(np.isfinite(measured)):
             return self._fallback(f"measured state is not 12 finite numbers: {measured!r}", None, None)
+        self._update_bias(measured)
         target = self._reference_state(reference, measured)
         if not np.all(np.isfinite(target)):
             return self._fallback(f"reference is not finite: {reference!r}", measured, None)
@@ -676,9 +739,11 @@ class NonlinearMpc:
         self._plan = accepted
         self._shifted_steps = 0
         self.last_failure = None
-        command = np.clip(accepted.u[0], self.params.rotor_min, self.params.rotor_max)
+        command = self._command(accepted.u[0])
+        self._last_command = command
         return ControlStep(rotor_command=command, status="optimal", iterations=total_iter,
-                           solve_time_s=total_time, state_estimate=measured.copy(), target_state=target,
+                           solve_time_s=total_time, state_estimate=measured.copy(),
+                           disturbance_estimate=self._disturbance_report(), target_state=target,
                            predicted_states=accepted.x.copy())
 
     def _fallback(self, why: str, measured: FloatArray | None, shifted_plan: _Plan | None,
@@ -700,7 +765,7 @@ class NonlinearMpc:
             shifted_plan.y = None          # the duals belonged to a failed QP
             self._plan = shifted_plan
             status: StepStatus = "shifted"
-            command = np.clip(shifted_plan.u[0], self.params.rotor_min, self.params.rotor_max)
+            command = self._command(shifted_plan.u[0])
             predicted = shifted_plan.x.copy()
         else:
             self._plan = None              # start cold when the next solve succeeds
@@ -708,10 +773,12 @@ class NonlinearMpc:
             status = "hover"
             command = self.u_trim.copy()
             predicted = None
+        self._last_command = command
         return ControlStep(rotor_command=command, status=status, iterations=iterations, solve_time_s=seconds,
-                           state_estimate=state, predicted_states=predicted)
+                           state_estimate=state, disturbance_estimate=self._disturbance_report(),
+                           predicted_states=predicted)
 
 
 def make_nmpc_controller(config: Config) -> NonlinearMpc:
     """The NMPC of `config.nmpc` on `config.vehicle`, at the autopilot's sample time."""
-    return NonlinearMpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s)
+    return NonlinearMpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s, config.estimator)

@@ -196,7 +196,7 @@ class NmpcSettings:
     """gauss-newton: the cost Hessian (P constant); exact: plus the dynamics' curvature weighted by the
     QP multipliers, convexified per stage (P updated; about 4 ms more per iteration); auto: exact on a
     cold start and after an iteration whose input step exceeded exact_hessian_step, else Gauss-Newton."""
-    exact_hessian_step: float = 0.1
+    exact_hessian_step: float = 0.3
     """auto: |du|_inf (rotor command units) above which the next iteration uses the exact Hessian."""
     rk4_substeps: int = 1
     """RK4 steps per Ts in the prediction model (1 = the report's RK4 over Ts)."""
@@ -204,6 +204,13 @@ class NmpcSettings:
     """Levenberg-Marquardt weight on |dz|^2 added to the Gauss-Newton Hessian (keeps P positive definite)."""
     trust_region_rad: float = 0.5
     """Largest roll or pitch change of the trajectory in one SQP step (a box trust region)."""
+    offset_free: bool = False
+    """Estimate a common rotor bias with the z subsystem's filter of [estimator] and predict with it
+    (u + d applied), so a bias such as the course's -0.1 leaves no offset in z."""
+    bias_tilt_limit_rad: float = 0.5
+    """offset_free: the bias filter (a linear model at hover) runs only while roll and pitch are within this."""
+    max_bias: float = 0.5
+    """offset_free: the bias estimate is clipped to +-max_bias (rotor command units)."""
     yaw_wrap: Literal["nearest", "none"] = "nearest"
     """nearest: aim at the copy of the yaw reference (mod 2 pi) nearest the measured yaw; none: as given."""
     divergence_bound: float = 1e4
@@ -243,6 +250,9 @@ class NmpcSettings:
         _require(self.rk4_substeps >= 1, "rk4_substeps", "must be >= 1", self.rk4_substeps)
         _require(self.regularisation > 0, "regularisation", "must be > 0", self.regularisation)
         _require(self.trust_region_rad > 0, "trust_region_rad", "must be > 0", self.trust_region_rad)
+        _require(0 < self.bias_tilt_limit_rad < math.pi / 2, "bias_tilt_limit_rad", "must be in (0, pi/2)",
+                 self.bias_tilt_limit_rad)
+        _require(0 < self.max_bias < 1.5, "max_bias", "must be in (0, 1.5)", self.max_bias)
         _require(self.yaw_wrap in ("nearest", "none"), "yaw_wrap", "must be nearest or none", self.yaw_wrap)
         _require(self.divergence_bound > 0, "divergence_bound", "must be > 0", self.divergence_bound)
         _require(self.divergence_growth > 1, "divergence_growth", "must be > 1", self.divergence_growth)

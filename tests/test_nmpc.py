@@ -369,3 +369,34 @@ def test_factory_builds_from_config() -> None:
     assert step.predicted_states is not None and step.predicted_states.shape == (11, 12)
     np.testing.assert_allclose(step.rotor_command, hover_trim(PARAMS), atol=1e-3)
     assert step.predicted_states[-1, I_Z] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_nmpc_tracks_the_mpc_path_better_than_the_linear_mpc() -> None:
+    """The "MPC" letters on the nonlinear plant, same config, same plant: the NMPC's RMS position
+    error is lower than the linear MPC's (no 2 degree tilt bound, no linearisation error)."""
+    config = Config()
+    nmpc = run_closed_loop(config, "mpc-path", "nmpc")
+    lmpc = run_closed_loop(config, "mpc-path", "lmpc")
+    assert_commands_in_bounds(nmpc)
+    assert all(s == "optimal" for s in nmpc.status)
+
+    def rms(record) -> float:
+        error = record.state[:, I_X:I_Z + 1] - record.reference[:, :3]
+        return float(np.sqrt(np.mean(np.sum(error ** 2, axis=1))))
+
+    assert rms(nmpc) < rms(lmpc)
+    # The NMPC uses its larger tilt: beyond the linear MPC's 2 degree bound.
+    assert np.degrees(np.max(np.abs(nmpc.state[:, [I_ALPHA, I_BETA]]))) > 2.0
+
+
+def test_offset_free_nmpc_removes_the_course_bias_offset() -> None:
+    """Bias -0.1 on every rotor (the course's offset-free deliverable): without the estimate the
+    NMPC hovers low; with the z subsystem's Kalman filter it learns d = -0.1 and the offset goes."""
+    biased = Config().replace("disturbance", rotor_bias=-0.1)
+    plain = run_closed_loop(biased, "step", "nmpc", duration_s=10.0)
+    offset_free = run_closed_loop(biased.replace("nmpc", offset_free=True), "step", "nmpc", duration_s=10.0)
+    assert abs(plain.state[-1, I_Z] - 2.0) > 0.05
+    assert abs(offset_free.state[-1, I_Z] - 2.0) < 0.005
+    assert offset_free.disturbance_estimate[-1, 2] == pytest.approx(-0.1, abs=0.005)
+    assert_commands_in_bounds(offset_free)
+    assert all(s == "optimal" for s in offset_free.status)
