@@ -788,9 +788,10 @@ class GroundControl:
         count = len(self.params)
         if not outcome.accepted:
             self.counters.params_refused += 1
-            self._send(link, statustext_message(m.MAV_SEVERITY_WARNING, f"Param refused: {outcome.reason}"[:50]), sender)
+            # The protocol's answer first (the old value), then why.
             if outcome.index >= 0:
                 self._send(link, param_value_message(name, outcome.value, count, outcome.index), sender)
+            self._send(link, statustext_message(m.MAV_SEVERITY_WARNING, f"Param refused: {outcome.reason}"[:50]), sender)
             return
         self.counters.params_set += 1
         if outcome.effect == "gcs":
