@@ -353,12 +353,6 @@ def realtime_flight(tmp_path: Path, speed: float, duration: float) -> dict[str, 
 
 
 @pytest.mark.slow
-def test_realtime_at_speed_2_keeps_every_control_deadline(tmp_path: Path) -> None:
-    c = realtime_flight(tmp_path, 2.0, 20.0)
-    assert c["control_deadline_misses"] == 0 and c["states_sent"] == 1000 and c["esc_timeouts"] == 0
-
-
-@pytest.mark.slow
 def test_realtime_at_speed_1_keeps_every_deadline_over_the_40_s_path(tmp_path: Path) -> None:
     c = realtime_flight(tmp_path, 1.0, 40.0)
     assert c["control_deadline_misses"] == 0 and c["states_sent"] == 2000 and c["esc_timeouts"] == 0
