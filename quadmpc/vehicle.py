@@ -14,7 +14,9 @@ R e_z = [sin(beta), -sin(alpha) cos(beta), cos(alpha) cos(beta)] does not depend
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Final
 
 import numpy as np
@@ -114,23 +116,42 @@ def clip_rotors(params: VehicleParams, u: FloatArray) -> FloatArray:
     return np.clip(u, params.rotor_min, params.rotor_max)
 
 
+@lru_cache(maxsize=64)
+def _model_constants(params: VehicleParams) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """The mixing matrix (row-major) and the inertia, as Python floats for the scalar hot path."""
+    return tuple(float(k) for k in params.mixing.ravel()), tuple(float(i) for i in params.inertia_kg_m2)
+
+
 def dynamics(params: VehicleParams, x: FloatArray, u: FloatArray,
              loads: ExternalLoads = NO_LOADS) -> FloatArray:
-    """x_dot = f(x, u) of the course model; u is clipped (after adding the bias) inside."""
-    u_applied = clip_rotors(params, np.asarray(u, dtype=float) + loads.rotor_bias)
-    wrench = params.mixing @ u_applied
-    thrust, moments = wrench[0], wrench[1:] + np.asarray(loads.moment_body_nm)
-    inertia = np.asarray(params.inertia_kg_m2, dtype=float)
-    omega = x[OMEGA]
+    """x_dot = f(x, u) of the course model; u is clipped (after adding the bias) inside.
+
+    Written out in scalars: the simulator calls this four times per RK4 substep at 250 Hz, and
+    numpy's per-call overhead on 3-vectors (np.cross alone) costs ten times the arithmetic.
+    """
+    mixing, (ix, iy, iz) = _model_constants(params)
+    lo, hi, bias = params.rotor_min, params.rotor_max, loads.rotor_bias
+    u_list = u.tolist() if isinstance(u, np.ndarray) else [float(v) for v in u]
+    u1, u2, u3, u4 = [min(max(v + bias, lo), hi) for v in u_list]
+    thrust = mixing[0] * u1 + mixing[1] * u2 + mixing[2] * u3 + mixing[3] * u4
+    mx = mixing[4] * u1 + mixing[5] * u2 + mixing[6] * u3 + mixing[7] * u4 + loads.moment_body_nm[0]
+    my = mixing[8] * u1 + mixing[9] * u2 + mixing[10] * u3 + mixing[11] * u4 + loads.moment_body_nm[1]
+    mz = mixing[12] * u1 + mixing[13] * u2 + mixing[14] * u3 + mixing[15] * u4 + loads.moment_body_nm[2]
+    wx, wy, wz, alpha, beta, _gamma, vx, vy, vz = (x.tolist() if isinstance(x, np.ndarray) else list(x))[:9]
     mass = params.mass_kg + loads.mass_change_kg
-    x_dot = np.empty(N_STATES)
-    x_dot[OMEGA] = (moments - np.cross(omega, inertia * omega)) / inertia
-    x_dot[THETA] = omega
-    accel = thrust * thrust_direction(x[I_ALPHA], x[I_BETA]) + np.asarray(loads.force_world_n)
-    accel[2] -= mass * params.gravity_m_s2
-    x_dot[VEL] = accel / mass
-    x_dot[POS] = x[VEL]
-    return x_dot
+    sa, ca, sb, cb = math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta)
+    fx, fy, fz = loads.force_world_n
+    return np.array([
+        # omega_dot = I^-1 (M - omega x I omega), I diagonal
+        (mx - (iz - iy) * wy * wz) / ix,
+        (my - (ix - iz) * wz * wx) / iy,
+        (mz - (iy - ix) * wx * wy) / iz,
+        wx, wy, wz,
+        (thrust * sb + fx) / mass,
+        (-thrust * sa * cb + fy) / mass,
+        (thrust * ca * cb + fz) / mass - params.gravity_m_s2,
+        vx, vy, vz,
+    ])
 
 
 def _skew(w: FloatArray) -> FloatArray:
