@@ -8,20 +8,29 @@ The optimal control problem (the report's equation 24, with the stage cost on x_
 
 with l(u) = r |u - u_s|^2 (default) or the authors' r (u1 + u2 + u3 + u4)^2.
 
-It is solved by Gauss-Newton SQP on the multiple-shooting formulation: each iteration linearises
-F along the current guess (analytic RK4 Jacobians, vectorised over the horizon) and solves one
-sparse QP in the step (dx_0..dx_N, du_0..du_{N-1}) with OSQP. Because the cost is quadratic, the
-Gauss-Newton Hessian is the cost Hessian: P never changes, and only the values of A (the RK4
-Jacobians) and the vectors q, l, u are updated; the sparsity pattern is built once. One iteration
-per control step (a real-time iteration) from the previous solution shifted, more while the
-steps are still large (a cold start, a changed reference, a large disturbance).
+It is solved by SQP on the multiple-shooting formulation: each iteration linearises F along the
+current guess (analytic RK4 Jacobians, vectorised over the horizon) and solves one sparse QP in the
+step (dx_0..dx_N, du_0..du_{N-1}) with OSQP, whose sparsity pattern is built once; only the values
+of A (the RK4 Jacobians), q, l, u (and P, see below) are updated. One iteration per control step
+(a real-time iteration) from the previous solution shifted, warm-started with its shifted duals.
+
+The Hessian is Gauss-Newton by default: the cost is quadratic, so that is the cost Hessian and P
+is constant. Gauss-Newton drops the dynamics' curvature weighted by the multipliers, which is
+harmless near a solution but not far from one, where the residuals (and multipliers) are large:
+from upside down the full Gauss-Newton steps cycle between two plans and never close the gaps.
+So (hessian = "auto") a cold start, and any iteration that follows an input step larger than
+`exact_hessian_step`, adds that curvature, by finite differences of the analytic Jacobians over
+(omega, alpha, beta, u), projected per stage onto the positive semidefinite cone. A box trust
+region on the roll and pitch steps keeps each linearisation where sin and cos are near-linear.
 
 Being inverted (roll = pi) is a legitimate state here (theta_dot = omega, R = Rx Ry Rz), but a
-Gauss-Newton step linearised there is blind: dv_z/dalpha = -F sin(alpha) cos(beta) / m = 0, so
-rolling looks useless and the symmetric "fall with the rotors off" trajectory is a fixed point.
-A cold start therefore begins from an infeasible multiple-shooting guess that turns the vehicle
-upright over the first part of the horizon (its nodes see the sensitivities of a rolling vehicle),
-iterated until converged.
+step linearised there is blind: dv_z/dalpha = -F sin(alpha) cos(beta) / m = 0, so rolling looks
+useless and the symmetric "fall with the rotors off" trajectory is a stationary point (IPOPT,
+started there, stays there too). A cold start therefore begins from a feasible guess flown by a
+simple righting law (the nodes see a turning vehicle), iterated until converged.
+
+Optionally (offset_free) a common rotor bias is estimated with the z subsystem's Kalman filter of
+autopilot.estimator, and the model applies u + d.
 
 Never raises from `step`: a failed QP or a diverging iteration falls back to the previous solution
 shifted, and after `max_shifted_steps` of those (or without any) to the hover thrust, reported in
@@ -421,7 +430,7 @@ class _Plan:
 
 
 class NonlinearMpc:
-    """The Controller named "nmpc": Gauss-Newton real-time iteration on the multiple-shooting QP."""
+    """The Controller named "nmpc": SQP real-time iteration on the sparse multiple-shooting QP (OSQP)."""
 
     name = "nmpc"
 

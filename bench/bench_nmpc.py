@@ -122,43 +122,62 @@ class IpoptNmpc:
                            solve_time_s=float(stats.get("t_wall_total", 0.0)), predicted_states=xs.T.copy())
 
 
-def fly(controller: Any, config: Config, scenario_name: str, duration_s: float | None = None) -> dict[str, Any]:
-    """Fly a scenario on the course plant; per-step wall times and the tracking error."""
+def fly_side_by_side(controllers: dict[str, Any], config: Config, scenario_name: str,
+                     duration_s: float | None = None) -> dict[str, dict[str, Any]]:
+    """Fly one scenario with every controller at once, each on its own copy of the course plant.
+
+    The controllers take turns at every control step, so a change in the machine's load (other
+    processes on the 2 cores) falls on all of them alike. Per controller: wall time per step
+    (median, p99, max) and the RMS of the 3-D position error.
+    """
     from sitl.plant import Plant
 
     scenario = make_scenario(scenario_name)
     ts = config.autopilot.sample_time_s
     duration = scenario.default_duration_s if duration_s is None else duration_s
     n_steps = int(math.ceil(duration / ts - 1e-9))
-    plant = Plant(config.vehicle, scenario.initial_state, config.disturbance, config.noise, config.plant)
-    controller.reset()
-    times, errors, fallbacks = [], [], 0
-    states = np.empty((n_steps, N_STATES))
+    plants = {name: Plant(config.vehicle, scenario.initial_state, config.disturbance, config.noise, config.plant)
+              for name in controllers}
+    times = {name: np.empty(n_steps) for name in controllers}
+    states = {name: np.empty((n_steps, N_STATES)) for name in controllers}
+    fallbacks = dict.fromkeys(controllers, 0)
+    references = np.empty((n_steps, 3))
+    for controller in controllers.values():
+        controller.reset()
     for k in range(n_steps):
         t = k * ts
         ref = scenario.reference(t)
-        states[k] = plant.state
-        errors.append(plant.state[[I_X, I_Y, I_Z]] - ref.position_m)
-        tic = time.perf_counter()
-        step = controller.step(t, plant.measure(), ref)
-        times.append(time.perf_counter() - tic)
-        fallbacks += step.status != "optimal"
-        plant.advance(step.rotor_command, ts)
-    err = np.asarray(errors)
-    ms = np.asarray(times) * 1e3
-    return {
-        "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-        "rms_position_error_m": float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
-        "final_error_m": [float(v) for v in err[-1]],
-        "max_tilt_deg": float(np.degrees(np.max(np.abs(states[:, 3:5])))),
-        "fallbacks": int(fallbacks), "steps": n_steps,
-    }
+        references[k] = ref.position_m
+        for name, controller in controllers.items():
+            plant = plants[name]
+            states[name][k] = plant.state
+            measured = plant.measure()
+            tic = time.perf_counter()
+            step = controller.step(t, measured, ref)
+            times[name][k] = time.perf_counter() - tic
+            fallbacks[name] += step.status != "optimal"
+            plant.advance(step.rotor_command, ts)
+    results = {}
+    for name in controllers:
+        err = states[name][:, [I_X, I_Y, I_Z]] - references
+        ms = times[name] * 1e3
+        results[name] = {
+            "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+            "rms_position_error_m": float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
+            "final_error_m": [float(v) for v in err[-1]],
+            "max_tilt_deg": float(np.degrees(np.max(np.abs(states[name][:, 3:5])))),
+            "final_abs_roll_deg": float(np.degrees(abs(math.remainder(states[name][-1, 3], 2 * math.pi)))),
+            "fallbacks": int(fallbacks[name]), "steps": n_steps,
+        }
+    return results
 
 
 def run(quick: bool = False) -> dict[str, Any]:
     """NMPC (RTI + OSQP) against CasADi + IPOPT (MX as the authors wrote it, and SX-expanded), same run."""
     config = Config()
-    scenarios = [("step", 10.0)] if quick else [("step", 10.0), ("mpc-path", 40.0)]
+    # recover-inverted: the peer starts from the authors' guess (the measured state, hover thrust);
+    # from it IPOPT stays at the inverted stationary point and falls (see autopilot/nmpc.py).
+    scenarios = [("step", 10.0)] if quick else [("step", 10.0), ("mpc-path", 40.0), ("recover-inverted", 30.0)]
     peers: dict[str, Any] = {
         "nmpc-rti-osqp": NonlinearMpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s),
         "ipopt-mx (authors)": IpoptNmpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s, expand=False),
@@ -168,7 +187,7 @@ def run(quick: bool = False) -> dict[str, Any]:
                                                expand=True)
     results: dict[str, Any] = {}
     for scenario, duration in scenarios:
-        row = {name: fly(ctrl, config, scenario, duration) for name, ctrl in peers.items()}
+        row = fly_side_by_side(peers, config, scenario, duration)
         ours = row["nmpc-rti-osqp"]
         for name, other in row.items():
             if name == "nmpc-rti-osqp":
@@ -184,6 +203,7 @@ def run(quick: bool = False) -> dict[str, Any]:
                          f"error ratio nmpc/peer {r['nmpc_error_ratio']:.3f}")
             print(f"{name:22s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
                   f"rms error {r['rms_position_error_m']:.4f} m  max tilt {r['max_tilt_deg']:.1f} deg  "
+                  f"final |roll| {r['final_abs_roll_deg']:.1f} deg  "
                   f"fallbacks {r['fallbacks']}{extra}")
     return results
 
