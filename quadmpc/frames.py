@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields as dataclass_fields
+from functools import lru_cache
 from typing import Any, Final, NamedTuple
 
 import numpy as np
@@ -384,6 +385,17 @@ def _enu_basis(home: HomePosition) -> FloatArray:
                      [cl * co, cl * so, sl]])
 
 
+@lru_cache(maxsize=16)
+def _tangent_plane(home: tuple[float, float, float]) -> tuple[FloatArray, FloatArray]:
+    """ECEF origin and ENU basis of a home, computed once: every HIL_STATE needs them."""
+    h0 = _checked_home(home)
+    origin = ecef_from_geodetic(h0.lat_deg, h0.lon_deg, h0.alt_m)
+    origin.setflags(write=False)
+    basis = _enu_basis(h0)
+    basis.setflags(write=False)
+    return origin, basis
+
+
 def geodetic_from_local_enu(position_enu_m: ArrayLike,
                             home: HomePosition | tuple[float, float, float] = DEFAULT_HOME,
                             ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -392,22 +404,20 @@ def geodetic_from_local_enu(position_enu_m: ArrayLike,
     The course frame is the tangent plane at home: "up" is the ellipsoid normal there, so a point
     10 km east at z = 0 is about 7.8 m above the ellipsoid. Altitudes are ellipsoidal heights.
     """
-    h0 = _checked_home(home)
+    origin, basis = _tangent_plane(tuple(home))
     enu = np.asarray(position_enu_m, dtype=np.float64)
     if enu.shape[-1:] != (3,):
         raise ValueError(f"position_enu_m: expected shape (..., 3), got {enu.shape}")
-    origin = ecef_from_geodetic(h0.lat_deg, h0.lon_deg, h0.alt_m)
-    return geodetic_from_ecef(origin + enu @ _enu_basis(h0))
+    return geodetic_from_ecef(origin + enu @ basis)
 
 
 def local_enu_from_geodetic(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike,
                             home: HomePosition | tuple[float, float, float] = DEFAULT_HOME,
                             ) -> FloatArray:
     """Course-frame position(s) (..., 3) (ENU, m, origin at home) of latitude, longitude (deg), altitude (m)."""
-    h0 = _checked_home(home)
-    origin = ecef_from_geodetic(h0.lat_deg, h0.lon_deg, h0.alt_m)
+    origin, basis = _tangent_plane(tuple(home))
     # Subtract before rotating so the small difference is formed at full precision.
-    return (ecef_from_geodetic(lat_deg, lon_deg, alt_m) - origin) @ _enu_basis(h0).T
+    return (ecef_from_geodetic(lat_deg, lon_deg, alt_m) - origin) @ basis.T
 
 
 # --------------------------------------------------------------------------------------------
