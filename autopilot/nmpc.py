@@ -56,6 +56,7 @@ from quadmpc.vehicle import (
     I_ALPHA,
     I_BETA,
     I_GAMMA,
+    I_VX,
     I_VZ,
     I_X,
     I_Y,
@@ -584,7 +585,10 @@ class NonlinearMpc:
         x = np.empty_like(plan.x)
         x[:n + 1 - steps] = plan.x[steps:]
         for k in range(n + 1 - steps, n + 1):
-            x[k] = rk4_next(self.params, x[k - 1:k], u[k - 1:k], self.sample_time_s, self.settings.rk4_substeps)[0]
+            # New tail nodes: drift on at constant velocity. Multiple shooting lets the next QP
+            # close the small gap this leaves, for less than a quarter of the cost of an RK4 call.
+            x[k] = x[k - 1]
+            x[k, I_X:I_Z + 1] += self.sample_time_s * x[k - 1, I_VX:I_VZ + 1]
         y = None
         if plan.y is not None:
             y_dyn = plan.y[NX:NX * (n + 1)].reshape(n, NX)
