@@ -191,6 +191,8 @@ class FlightModes:
         """Mission sequence numbers reached since the link last popped them."""
         self.mission: list[MissionStep] = []
         self.mission_index = 0
+        self.mission_complete = False
+        """The last mission flown ran to its end (MISSION_CURRENT's MISSION_STATE_COMPLETE)."""
         self.t_s = math.nan
         self.state = np.zeros(N_STATES)
         self.healthy = False
@@ -376,6 +378,7 @@ class FlightModes:
             self.mission_index = index
         elif self.mode != FlightMode.MISSION and self.mission_index >= len(self.mission):
             self.mission_index = 0
+        self.mission_complete = False
         self._set_mode(FlightMode.MISSION)
         if self.armed:
             self._start_mission_step()
@@ -385,6 +388,7 @@ class FlightModes:
         """A new mission (uploaded or cleared); a running mission holds where it is."""
         self.mission = list(steps)
         self.mission_index = 0
+        self.mission_complete = False
         if self.mode == FlightMode.MISSION:
             self._set_mode(FlightMode.HOLD)
             if self.armed:
@@ -398,6 +402,16 @@ class FlightModes:
         if self.mode == FlightMode.MISSION and self.armed:
             self._start_mission_step()
         return ACCEPTED
+
+    @property
+    def mission_state(self) -> Literal["none", "not_started", "active", "paused", "complete"]:
+        if not self.mission:
+            return "none"
+        if self.mode == FlightMode.MISSION:
+            return "active"
+        if self.mission_complete:
+            return "complete"
+        return "paused" if self.mission_index > 0 else "not_started"
 
     @property
     def current_mission_seq(self) -> int:
@@ -496,6 +510,7 @@ class FlightModes:
     def _start_mission_step(self) -> None:
         self._reached_at = None
         if self.mission_index >= len(self.mission):
+            self.mission_complete = True
             self._set_mode(FlightMode.HOLD)
             self._hold_here()
             self._event(6, "Mission finished, holding")
@@ -583,6 +598,7 @@ class FlightModes:
             if self.mode == FlightMode.MISSION and self.mission_index < len(self.mission):
                 self.reached.append(self.mission[self.mission_index].seq)
                 self.mission_index += 1
+                self.mission_complete = self.mission_index >= len(self.mission)
             self._disarm("Landed, disarmed")
             self._set_mode(FlightMode.HOLD)
 

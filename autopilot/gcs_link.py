@@ -89,6 +89,9 @@ DATA_STREAM_GROUPS: Final = {
     m.MAV_DATA_STREAM_EXTRA3: (m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, m.MAVLINK_MSG_ID_HOME_POSITION),
 }
 """REQUEST_DATA_STREAM groups (MAVProxy still asks this way) and the messages each one carries."""
+MISSION_STATES: Final = {"none": m.MISSION_STATE_NO_MISSION, "not_started": m.MISSION_STATE_NOT_STARTED,
+                         "active": m.MISSION_STATE_ACTIVE, "paused": m.MISSION_STATE_PAUSED,
+                         "complete": m.MISSION_STATE_COMPLETE}
 MIN_INTERVAL_S: Final = 0.01
 """No message faster than 100 Hz, whatever a ground station asks."""
 PEER_TIMEOUT_S: Final = 10.0
@@ -427,8 +430,9 @@ class GroundControl:
         if msg_id == m.MAVLINK_MSG_ID_MISSION_CURRENT:
             with self.lock:
                 seq, total = self.modes.current_mission_seq, len(self.missions.items)
-                running = self.modes.mode == FlightMode.MISSION
-            state = m.MISSION_STATE_ACTIVE if running else (m.MISSION_STATE_NOT_STARTED if total else m.MISSION_STATE_NO_MISSION)
+                state = MISSION_STATES[self.modes.mission_state]
+                if state == m.MISSION_STATE_COMPLETE:
+                    seq = total  # one past the last item once it is done (MAVSDK's "finished")
             return m.MAVLink_mission_current_message(seq, total, state, 0)
         if msg_id == m.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return autopilot_version_message(self.system_id)
@@ -537,7 +541,9 @@ class GroundControl:
             self._on_command(link, message, sender, now)
         elif kind == "SET_MODE":
             with self.lock:
-                self._set_mode_from(int(message.base_mode), int(message.custom_mode))
+                outcome = self._set_mode_from(int(message.base_mode), int(message.custom_mode))
+            if not outcome.accepted:  # SET_MODE has no ACK: say why in text
+                self._send(link, statustext_message(m.MAV_SEVERITY_WARNING, outcome.reason), sender)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_position_target(message)
         elif kind.startswith("PARAM_"):
@@ -576,8 +582,6 @@ class GroundControl:
         outcome = self.modes.set_mode(mode)
         if outcome.accepted:
             self.counters.mode_changes += 1
-        elif outcome.reason:
-            self.modes.events.append((4, outcome.reason))
         return outcome
 
     def _on_position_target(self, message: Any) -> None:
