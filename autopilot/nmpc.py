@@ -174,27 +174,34 @@ def rk4_step(params: VehicleParams, x: FloatArray, u: FloatArray, h: float, subs
     u = np.asarray(u, dtype=float)
     m = x.shape[0]
     dt = h / substeps
-    eye = np.broadcast_to(np.eye(NX), (m, NX, NX))
-    a_total = np.array(eye)
-    b_total = np.zeros((m, NX, NU))
+    # Tangents with respect to (x, u) side by side, (M, 12, 16): one matmul per stage.
+    seed = np.zeros((m, NX, NX + NU))
+    seed[:, :, :NX] = np.eye(NX)
+    total: FloatArray | None = None
     for _ in range(substeps):
         k1, a1, b1 = batched_dynamics(params, x, u)
         k2, a2, b2 = batched_dynamics(params, x + 0.5 * dt * k1, u)
         k3, a3, b3 = batched_dynamics(params, x + 0.5 * dt * k2, u)
         k4, a4, b4 = batched_dynamics(params, x + dt * k3, u)
         # d k_i / d(x, u) through the stage points x + c_i dt k_{i-1}.
-        d2x = a2 + 0.5 * dt * (a2 @ a1)
-        d2u = b2 + 0.5 * dt * (a2 @ b1)
-        d3x = a3 + 0.5 * dt * (a3 @ d2x)
-        d3u = b3 + 0.5 * dt * (a3 @ d2u)
-        d4x = a4 + dt * (a4 @ d3x)
-        d4u = b4 + dt * (a4 @ d3u)
-        a_step = eye + dt / 6.0 * (a1 + 2.0 * d2x + 2.0 * d3x + d4x)
-        b_step = dt / 6.0 * (b1 + 2.0 * d2u + 2.0 * d3u + d4u)
+        d1 = np.concatenate([a1, b1], axis=2)
+        d2 = a2 @ (seed + 0.5 * dt * d1)
+        d2[:, :, NX:] += b2
+        d3 = a3 @ (seed + 0.5 * dt * d2)
+        d3[:, :, NX:] += b3
+        d4 = a4 @ (seed + dt * d3)
+        d4[:, :, NX:] += b4
+        step = seed + dt / 6.0 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
         x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        b_total = a_step @ b_total + b_step
-        a_total = a_step @ a_total
-    return x, a_total, b_total
+        if total is None:
+            total = step
+        else:
+            # Chain: d x_new / d(x0, u) = A_step d x / d(x0, u) + [0, B_step].
+            chained = step[:, :, :NX] @ total
+            chained[:, :, NX:] += step[:, :, NX:]
+            total = chained
+    assert total is not None
+    return x, total[:, :, :NX].copy(), total[:, :, NX:].copy()
 
 
 def rk4_next(params: VehicleParams, x: FloatArray, u: FloatArray, h: float, substeps: int = 1) -> FloatArray:
