@@ -31,11 +31,13 @@ breaks the schema is counted and skipped instead of raising in a control loop (u
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
 import secrets
 import struct
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -55,6 +57,11 @@ LIVELINESS_TOPIC = "alive"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where a peer ground station listens and peer services connect when no endpoint is given,
 and where a client looks for its router: loopback only."""
+
+TX_QUEUE_BATCHES = 16
+"""Zenoh transmit queue of the data priority, in batches of up to 64 KB (Zenoh's default is 2)."""
+WAIT_BEFORE_DROP_US = 50_000
+"""How long a put waits for room in that queue before the sample is dropped (Zenoh's default 1 ms)."""
 
 STATE_COMPONENTS = ("omega_x", "omega_y", "omega_z", "alpha", "beta", "gamma",
                     "v_x", "v_y", "v_z", "p_x", "p_y", "p_z")
@@ -98,9 +105,12 @@ class Field:
         return [(self.name, {"int": "INTEGER", "float": "REAL", "text": "TEXT", "bool": "INTEGER"}[self.kind])]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Topic:
-    """One topic: who publishes it, what it means, and its fields."""
+    """One topic: who publishes it, what it means, and its fields.
+
+    Compared and hashed by identity (each topic is one object in `TOPICS`): the encoder looks its
+    plan up per sample, and hashing every field's value instead cost more than the encoding."""
 
     service: str
     name: str
@@ -372,30 +382,71 @@ def payload_data(topic: Topic, payload: Mapping[str, Any]) -> dict[str, Any]:
     return {f.name: _normalise(f, payload[f.name], f"{topic.service}/{topic.name}.{f.name}") for f in topic.fields}
 
 
+def _plan(topic: Topic) -> tuple[tuple[Field, str, str, str, int, frozenset[str], str], ...]:
+    """Per field: (field, name, kind, struct code, length, component labels, where) for the encoder."""
+    codes = {"float": "d", "int": "q", "bool": "?"}
+    return tuple((f, f.name, f.kind, f"{len(f.components)}d" if f.kind == "vector" else codes.get(f.kind, ""),
+                  len(f.components), frozenset(f.components), f"{topic.service}/{topic.name}.{f.name}")
+                 for f in topic.fields)
+
+
+_PLANS = {t: _plan(t) for t in TOPIC_LIST}
+_HEADER_FORMAT = _HEADER.format
+_NAN = math.nan
+
+
 def encode_sample(topic: Topic, payload: Mapping[str, Any], seq: int, publisher_id: str,
                   sent_unix_s: float) -> bytes:
     """One sample on the wire (layout in the module docstring); TelemetrySchemaError if the
-    payload breaks the schema. `publisher_id` is 16 hex digits."""
-    data = payload_data(topic, payload)
-    parts = [_HEADER.pack(MAGIC, SCHEMA_VERSION, 0, seq, sent_unix_s, bytes.fromhex(publisher_id))]
-    for kind, packer, fields in _SEGMENTS[topic]:
-        if kind == "fixed":
-            values: list[Any] = []
-            for f in fields:
-                if f.kind == "vector":
-                    values.extend(data[f.name])
+    payload breaks the schema. `publisher_id` is 16 hex digits.
+
+    One pass and one struct.pack: the common types (float, int, bool, str, float64 arrays,
+    dicts of floats) take a fast path; anything else goes through `_normalise`, which converts
+    it or names the fault.
+    """
+    if payload.keys() != topic.field_names:
+        payload_data(topic, payload)  # raises, naming the missing and unknown fields
+    fmt = [_HEADER_FORMAT]
+    values: list[Any] = [MAGIC, SCHEMA_VERSION, 0, seq, sent_unix_s, bytes.fromhex(publisher_id)]
+    append, extend, code = values.append, values.extend, fmt.append
+    for f, name, kind, struct_code, n, labels, where in _PLANS[topic]:
+        v = payload[name]
+        if kind == "vector":
+            code(struct_code)
+            tv = type(v)
+            if tv is np.ndarray and v.dtype == np.float64 and v.shape == (n,):
+                extend(v.tolist())
+            elif tv is dict and v.keys() <= labels:
+                vec = [v.get(c, _NAN) for c in f.components]
+                if all(type(x) is float or type(x) is int for x in vec):
+                    extend(vec)
                 else:
-                    values.append(data[f.name])
-            parts.append(packer.pack(*values))
+                    extend(_normalise(f, v, where))
+            else:
+                extend(_normalise(f, v, where))
+        elif kind == "float":
+            code("d")
+            append(v if type(v) is float else _normalise(f, v, where))
+        elif kind == "int":
+            code("q")
+            append(v if type(v) is int and -0x8000000000000000 <= v <= 0x7FFFFFFFFFFFFFFF else _normalise(f, v, where))
+        elif kind == "bool":
+            code("?")
+            append(v if type(v) is bool else _normalise(f, v, where))
         elif kind == "text":
-            text = data[fields[0].name].encode()
-            parts.append(_U16.pack(len(text)))
-            parts.append(text)
+            text = (v if type(v) is str else _normalise(f, v, where)).encode()
+            if len(text) > 0xFFFF:
+                raise TelemetrySchemaError(f"{where}: longer than 65535 bytes")
+            code(f"H{len(text)}s")
+            append(len(text))
+            append(text)
         else:
-            arr = data[fields[0].name]
-            parts.append(_U32.pack(arr.shape[0]))
-            parts.append(np.ascontiguousarray(arr, dtype="<f8").tobytes())
-    return b"".join(parts)
+            arr = _normalise(f, v, where)
+            blob = np.ascontiguousarray(arr, dtype="<f8").tobytes()
+            code(f"I{len(blob)}s")
+            append(arr.shape[0])
+            append(blob)
+    return struct.pack("".join(fmt), *values)
 
 
 @dataclass(frozen=True)
@@ -508,6 +559,11 @@ def zenoh_config(settings: ZenohSettings, *, listen_by_default: bool = False) ->
     config.insert_json5("scouting/gossip/enabled", "false")
     config.insert_json5("connect/retry", json.dumps(
         {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}))
+    # Bursts (a lockstep flight flat out, a backlog after a pause) must not overflow Zenoh's queue
+    # of 2 batches and be dropped after 1 ms: more room, and a longer wait before dropping. Only
+    # the publisher's sender thread ever waits; the control loop never calls put().
+    config.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
+    config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US))
     if settings.mode == "client":
         config.insert_json5("connect/timeout_ms", "-1")
         config.insert_json5("connect/exit_on_failure", "false")
@@ -517,11 +573,20 @@ def zenoh_config(settings: ZenohSettings, *, listen_by_default: bool = False) ->
 class TelemetryPublisher:
     """One service's telemetry: a Zenoh session, a publisher per topic, a liveliness token.
 
-    `publish` never blocks the caller: it encodes the payload and hands it to Zenoh with
-    congestion control DROP. Counters (`sent`, `dropped`, `rejected`, per topic) tell what was
-    lost on this side; what Zenoh dropped downstream shows as sequence gaps at the receiver.
-    Close it (or use it as a context manager): a session left open can hang the process at exit.
+    `publish` never blocks the caller: it checks and encodes the payload (microseconds) and
+    appends it to a bounded queue; a sender thread of its own hands the queue to Zenoh with
+    congestion control DROP. Measured here, a Zenoh put with a remote subscriber costs the
+    calling thread tens of microseconds when the process is busy (cross-thread wake-ups), so
+    the control loop pays only the encoding. A full queue drops the sample and counts it.
+    Counters (`sent`, `dropped`, `rejected`, per topic) tell what was lost on this side; what
+    Zenoh dropped downstream shows as sequence gaps at the receiver.
+
+    Close it (or use it as a context manager): `close()` sends what is queued, withdraws the
+    liveliness token and closes the session (a session left open can hang the process at exit).
     """
+
+    QUEUE_LIMIT = 10000
+    """Samples waiting for the sender beyond which `publish` drops (about 40 MB of predictions)."""
 
     def __init__(self, settings: ZenohSettings, vehicle: int, service: str, *, strict: bool = False) -> None:
         import zenoh
@@ -542,6 +607,10 @@ class TelemetryPublisher:
         self.rejected = dict.fromkeys(topics, 0)
         self._warned: set[str] = set()
         self._closed = False
+        self._queue: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._pending = False
         self._session = zenoh.open(zenoh_config(settings))
         try:
             self._publishers = {
@@ -553,6 +622,8 @@ class TelemetryPublisher:
             self._session.close()
             raise
         self._zerror = zenoh.ZError
+        self._sender = threading.Thread(target=self._send_loop, name=f"telemetry-{service}", daemon=True)
+        self._sender.start()
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -560,12 +631,12 @@ class TelemetryPublisher:
 
     @property
     def drops(self) -> int:
-        """Samples this side could not send or would not send (put failures and schema rejections)."""
+        """Samples this side could not send or would not send (queue full, put failures, schema rejections)."""
         return sum(self.dropped.values()) + sum(self.rejected.values())
 
     def publish(self, topic: str, payload: Mapping[str, Any]) -> None:
-        """Send one sample of `topic` (a topic of this service); never blocks, never raises
-        on a bad payload unless `strict` (it is counted in `rejected` and logged once per topic)."""
+        """Queue one sample of `topic` (a topic of this service) for sending; never blocks, never
+        raises on a bad payload unless `strict` (it is counted in `rejected` and logged once per topic)."""
         t = self._topics.get(topic)
         if t is None:
             raise ValueError(f"{self.service} publishes no topic {topic!r} (known: {', '.join(self._topics)})")
@@ -581,16 +652,34 @@ class TelemetryPublisher:
                 log.warning("telemetry %s/%s: payload rejected (%s); further rejections are only counted",
                             self.service, topic, exc)
             return
-        self._seq[topic] = seq + 1
-        if self._closed:
-            self.dropped[topic] += 1
-            return
-        try:
-            self._publishers[topic].put(data)
-        except self._zerror:
-            self.dropped[topic] += 1
-            return
-        self.sent[topic] += 1
+        self._seq[topic] = seq + 1  # a sample dropped from here on shows as a gap at the receiver
+        with self._lock:
+            if self._closed or len(self._queue) >= self.QUEUE_LIMIT:
+                self.dropped[topic] += 1
+                return
+            self._queue.append((topic, data))
+            if not self._pending:  # wake the sender once per burst, not once per sample
+                self._pending = True
+                self._wake.set()
+
+    def _send_loop(self) -> None:
+        while True:
+            self._wake.wait()
+            with self._lock:
+                batch = list(self._queue)
+                self._queue.clear()
+                self._pending = False
+                self._wake.clear()
+                closed = self._closed
+            for topic, data in batch:
+                try:
+                    self._publishers[topic].put(data)
+                except self._zerror:
+                    self.dropped[topic] += 1
+                else:
+                    self.sent[topic] += 1
+            if closed:
+                return
 
     def matched(self, topic: str) -> bool:
         """Whether some subscriber currently matches `topic`."""
@@ -608,14 +697,26 @@ class TelemetryPublisher:
                 return False
             time.sleep(0.005)
 
+    def wait_until_sent(self, timeout_s: float = 5.0) -> bool:
+        """Wait until the sender has handed every queued sample to Zenoh (True), or `timeout_s` passed."""
+        deadline = time.monotonic() + timeout_s
+        while self._queue:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
     def counters(self) -> dict[str, dict[str, int]]:
         return {"sent": dict(self.sent), "dropped": dict(self.dropped), "rejected": dict(self.rejected)}
 
     def close(self) -> None:
-        """Withdraw the liveliness token and close the session (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
+        """Send what is queued, withdraw the liveliness token, close the session (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._wake.set()
+        self._sender.join()
         try:
             self._token.undeclare()
         except Exception:  # already gone with a broken session; closing is what matters

@@ -127,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.malformed):
             # straight on the session: the publisher itself only sends what the schema allows
             autopilot._session.put(f"quadmpc/{args.vehicle}/autopilot/control", b"not telemetry %d" % i)
-        counters = {"sitl": sitl.counters(), "autopilot": autopilot.counters()}
         time.sleep(0.2)  # let the last samples leave before the tokens are withdrawn
+    counters = {"sitl": sitl.counters(), "autopilot": autopilot.counters()}  # after close: all sent
     if args.counters:
         Path(args.counters).write_text(json.dumps(counters))
     return 0

@@ -29,6 +29,9 @@ def main(endpoints: list[str]) -> int:
     config.insert_json5("connect/endpoints", "[]")
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
+    # the same transmit queue as the services' sessions (quadmpc.telemetry.zenoh_config)
+    config.insert_json5("transport/link/tx/queue/size/data", "16")
+    config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "50000")
     with zenoh.open(config):
         print(f"router ready on {endpoints}", file=sys.stderr, flush=True)
         while not stop.wait(0.2):
