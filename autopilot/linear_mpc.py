@@ -37,7 +37,9 @@ class LinearMpcController:
         bounds = {"x": mpc.input_x, "y": mpc.input_y, "z": mpc.input_z, "yaw": mpc.input_yaw}
         solver = SolverSettings(eps_abs=mpc.eps_abs, eps_rel=mpc.eps_rel, refine_eps=mpc.refine_eps,
                                 max_iter=mpc.max_iter, check_termination=mpc.check_termination,
-                                polishing=mpc.polishing, explicit_shortcut=mpc.explicit_shortcut)
+                                polishing=mpc.polishing, explicit_shortcut=mpc.explicit_shortcut,
+                                qp_solver=mpc.qp_solver, active_set_tolerance=mpc.active_set_tolerance,
+                                active_set_max_iter=mpc.active_set_max_iter)
         self.estimators: dict[SubsystemName, SubsystemEstimator] = {}
         self.mpcs: dict[SubsystemName, SubsystemMpc] = {}
         for name in SUBSYSTEMS:

@@ -28,6 +28,7 @@ How it is solved, and why it is fast:
 from __future__ import annotations
 
 import functools
+import time
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -35,6 +36,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from autopilot.dual_active_set import LeastNormPolytopeQp
 from autopilot.steady_state_target import SteadyStateTarget, Target
 from autopilot.terminal_set import Polytope, lqr_gain, lqr_terminal_set
 from quadmpc.linearisation import DiscreteSubsystem
@@ -48,7 +50,16 @@ _SOFT_ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_I
 
 @dataclass(frozen=True)
 class SolverSettings:
-    """OSQP settings of the subsystem QPs."""
+    """How the subsystem QPs are solved: the dual active-set method, with OSQP as its fallback."""
+
+    qp_solver: Literal["active-set", "osqp"] = "active-set"
+    """active-set: the Goldfarb-Idnani dual method of autopilot/dual_active_set.py, warm-started
+    from the previous working set shifted by one step, exact on its active set (OSQP runs only if
+    it does not converge); osqp: OSQP for the nominal QP every time."""
+    active_set_tolerance: float = 1e-9
+    """Bound violation (constraint row units) the active-set solution may have."""
+    active_set_max_iter: int = 400
+    """Working-set changes per solve before the active-set method gives up and OSQP runs."""
 
     eps_abs: float = 1e-4
     """ADMM tolerance before the polish (the polish makes the answer exact on its active set)."""
@@ -76,9 +87,11 @@ class SubsystemStep:
     status: SubsystemLaw
     """optimal: the nominal QP's optimum; soft: the soft QP; lqr: the saturated LQR."""
     iterations: int
-    """OSQP iterations summed over the QPs solved this step (0 when no solver ran)."""
+    """Solver iterations summed over the QPs solved this step: working-set changes of the active-set
+    method plus OSQP's iterations (0 when no solver ran)."""
     solve_time_s: float
-    """OSQP's own solve (+ polish) time summed over the QPs solved this step."""
+    """The solvers' own time summed over the QPs solved this step: the active-set call timed
+    around itself, OSQP's solve + polish by its own clock."""
     explicit: bool
     """True when the unconstrained optimum was feasible and used without calling OSQP."""
     target: Target
@@ -88,6 +101,9 @@ class SubsystemStep:
     """(N,) predicted subsystem inputs."""
     detail: str = ""
     """Why a fallback happened (solver status, target infeasibility)."""
+    solver: str = ""
+    """What produced the plan: explicit (the LQR plan was feasible), active-set, osqp,
+    osqp-fallback (OSQP after the active-set method did not converge), or none."""
 
 
 @dataclass(frozen=True)
@@ -249,6 +265,9 @@ class SubsystemMpc:
         self._rows_x = np.vstack(rows_x)  # row values of the LQR plan (c = 0) per unit dx_0
         self._m = A_nom.shape[0]
         hessian = 2.0 * float(design.R + design.B_P_B)
+        self._active_set = LeastNormPolytopeQp(A_nom, tolerance=solver.active_set_tolerance,
+                                               max_iter=solver.active_set_max_iter)
+        self._shift_map = self._working_set_shift()
         self._nominal = osqp.OSQP()
         self._nominal.setup(sp.csc_matrix(hessian * np.eye(N)), np.zeros(N), sp.csc_matrix(A_nom),
                             -np.full(self._m, _INF), np.full(self._m, _INF), **self._osqp_settings())
@@ -278,6 +297,11 @@ class SubsystemMpc:
                          sp.csc_matrix(A_soft), -np.full(self._soft_m, _INF), np.full(self._soft_m, _INF),
                          **self._osqp_settings())
         self._cached_target_key: tuple[float, ...] | None = None
+        self._target_key: tuple[float, ...] | None = None
+        self._target_value: Target | None = None
+        # One product gives the whole plan: [X; U] = plan_map [dx_0; c].
+        self._plan_map = np.vstack([np.hstack([Phi, Gam]), np.hstack([self._Ku_x, self._Ku_c])])
+        self._plan_map_x = np.ascontiguousarray(self._plan_map[:, :n])
         self._cached_bounds: tuple[FloatArray, FloatArray] | None = None
         self.reset()
 
@@ -286,8 +310,23 @@ class SubsystemMpc:
                     max_iter=self.solver.max_iter, check_termination=self.solver.check_termination,
                     polishing=self.solver.polishing, warm_starting=True)
 
+    def _working_set_shift(self) -> FloatArray:
+        """Row i of this step's plan -> the row that constrains the same thing one step later
+        (-1: none), for warm-starting the active-set method: inputs and tilt rows move one step
+        earlier, the terminal rows stay."""
+        N = self.N
+        per_step = self._state_G.shape[0]
+        shift = np.full(self._m, -1, dtype=int)
+        shift[1:N] = np.arange(N - 1)
+        for j in range(1, N):  # state rows of step k = j + 1 become those of step j
+            shift[N + j * per_step:N + (j + 1) * per_step] = N + (j - 1) * per_step + np.arange(per_step)
+        start = N + self._n_state
+        shift[start:] = np.arange(start, self._m)
+        return shift
+
     def reset(self) -> None:
         """Forget warm starts."""
+        self._last_working_set: tuple[FloatArray, FloatArray] | None = None
         self._last_nominal: tuple[FloatArray, FloatArray] | None = None
         self._last_soft: tuple[FloatArray, FloatArray] | None = None
         self._nominal.warm_start(x=np.zeros(self.N), y=np.zeros(self._m))
@@ -327,15 +366,23 @@ class SubsystemMpc:
         self._cached_target_key, self._cached_bounds = key, bounds
         return bounds
 
+    def _target(self, reference: float, disturbance: float | FloatArray) -> Target:
+        """The steady-state target, reused while the reference and the disturbance stay the same
+        (hover, regulation, the yaw and z parts of most paths)."""
+        key = (float(reference), *np.ravel(disturbance).tolist())
+        if key != self._target_key:
+            self._target_key, self._target_value = key, self.target_problem.solve(reference, disturbance)
+        return self._target_value
+
     def step(self, state: FloatArray, reference: float, disturbance: float | FloatArray = 0.0) -> SubsystemStep:
         """The input for the measured or estimated subsystem state (n,) and the output reference
         (m or rad); `disturbance` is the estimated input disturbance d (input units). Never raises."""
         try:
-            if not (np.isfinite(reference) and np.all(np.isfinite(disturbance))):
+            if not (np.isfinite(reference) and np.isfinite(disturbance).all()):
                 raise ValueError("non-finite reference or disturbance")
-            target = self.target_problem.solve(reference, disturbance)
+            target = self._target(reference, disturbance)
             dx0 = np.asarray(state, dtype=float).reshape(self.n) - target.state
-            if not np.all(np.isfinite(dx0)):
+            if not np.isfinite(dx0).all():
                 raise ValueError("non-finite state")
         except (ValueError, TypeError) as exc:
             return self._hold(f"bad input: {exc}")
@@ -343,20 +390,39 @@ class SubsystemMpc:
         offsets = self._rows_x @ dx0  # the row values of the LQR plan (c = 0)
         lo_c, hi_c = lo - offsets, hi - offsets
 
-        if self.solver.explicit_shortcut and target.feasible and np.all(lo_c <= 0.0) and np.all(hi_c >= 0.0):
-            return self._result(target, dx0, np.zeros(self.N), "optimal", 0, 0.0, explicit=True)
+        if self.solver.explicit_shortcut and target.feasible and lo_c.max() <= 0.0 and hi_c.min() >= 0.0:
+            self._last_working_set = None
+            return self._result(target, dx0, np.zeros(self.N), "optimal", 0, 0.0, explicit=True,
+                                solver="explicit")
 
         iterations, solve_time, details = 0, 0.0, []
+        nominal_infeasible = False
         if not target.feasible:
             details.append(f"target: {target.reason}")
-        else:
+        elif self.solver.qp_solver == "active-set":
+            tic = time.perf_counter()
+            warm = self._last_working_set
+            res_as = self._active_set.solve(lo_c, hi_c, *(warm if warm is not None else (None, None)))
+            iterations += res_as.iterations
+            solve_time += time.perf_counter() - tic
+            if res_as.status == "solved":
+                shifted = self._shift_map[res_as.active_rows]
+                keep = shifted >= 0
+                self._last_working_set = (shifted[keep], res_as.active_signs[keep])
+                return self._result(target, dx0, res_as.x, "optimal", iterations, solve_time, solver="active-set")
+            self._last_working_set = None
+            details.append(f"nominal QP: active set {res_as.status}")
+            nominal_infeasible = res_as.status == "infeasible"
+        if target.feasible and not nominal_infeasible:
             self._nominal.update(l=lo_c, u=hi_c)
             res, its, t = self._solve(self._nominal, self._last_nominal, self.N, accept=_SOLVED)
             iterations += its
             solve_time += t
+            osqp_name = "osqp" if self.solver.qp_solver == "osqp" else "osqp-fallback"
             if res is not None:
                 self._last_nominal = (res.x.copy(), res.y.copy())
-                return self._result(target, dx0, res.x, "optimal", iterations, solve_time)
+                return self._result(target, dx0, res.x, "optimal", iterations, solve_time, solver=osqp_name,
+                                    detail="; ".join(details))
             self._last_nominal = None
             details.append(f"nominal QP: {self._nominal_status}")
 
@@ -374,11 +440,11 @@ class SubsystemMpc:
         if res is not None:
             self._last_soft = (res.x.copy(), res.y.copy())
             return self._result(target, dx0, res.x[:self.N], "soft", iterations, solve_time,
-                                detail="; ".join(details))
+                                detail="; ".join(details), solver="osqp")
         self._last_soft = None
         details.append(f"soft QP: {self._nominal_status}")
         return self._result(target, dx0, np.zeros(self.N), "lqr", iterations, solve_time,
-                            detail="; ".join(details))
+                            detail="; ".join(details), solver="none")
 
     def _solve(self, problem: osqp.OSQP, last: tuple[FloatArray, FloatArray] | None, n_var: int,
                accept: tuple) -> tuple[object | None, int, float]:
@@ -414,16 +480,19 @@ class SubsystemMpc:
         target = Target(state=np.zeros(self.n), input=0.0, feasible=False, reason=detail)
         return SubsystemStep(input=0.0, status="lqr", iterations=0, solve_time_s=0.0, explicit=False,
                              target=target, predicted_states=np.zeros((N + 1, self.n)),
-                             predicted_inputs=np.zeros(N), detail=detail)
+                             predicted_inputs=np.zeros(N), detail=detail, solver="none")
 
     def _result(self, target: Target, dx0: FloatArray, c: FloatArray, status: SubsystemLaw,
-                iterations: int, solve_time: float, explicit: bool = False, detail: str = "") -> SubsystemStep:
+                iterations: int, solve_time: float, explicit: bool = False, detail: str = "",
+                solver: str = "") -> SubsystemStep:
         d = self.design
-        U = self._Ku_x @ dx0 + self._Ku_c @ c
+        n_x = (self.N + 1) * self.n
+        plan = self._plan_map_x @ dx0 if explicit else self._plan_map @ np.concatenate([dx0, c])
+        U = plan[n_x:]
         if status == "lqr":
             U = np.clip(U, d.input_min - target.input, d.input_max - target.input)  # the saturated LQR
-        v = float(np.clip(target.input + U[0], d.input_min, d.input_max))
-        states = (self._Phi @ dx0 + self._Gam @ c).reshape(self.N + 1, self.n) + target.state
+        v = min(max(target.input + float(U[0]), d.input_min), d.input_max)
+        states = plan[:n_x].reshape(self.N + 1, self.n) + target.state
         return SubsystemStep(input=v, status=status, iterations=int(iterations), solve_time_s=float(solve_time),
                              explicit=explicit, target=target, predicted_states=states,
-                             predicted_inputs=target.input + U, detail=detail)
+                             predicted_inputs=target.input + U, detail=detail, solver=solver)

@@ -6,6 +6,11 @@ offset-free controller on the nonlinear plant. Every contender sees the same seq
 states and references. Times are wall time around each call (Python overhead included), medians
 and p99 in microseconds.
 
+Contenders: the default controller (dual active-set QP solver, skipped when the LQR plan is
+feasible), the same with OSQP as the QP solver, and both with the shortcut off (a QP solved for
+every subsystem at every step); the offset-free step adds the estimators. They are replayed
+interleaved, so a change in the machine's load hits them alike.
+
 The peer is the textbook way to write the report's problems: per subsystem a CVXPY target
 problem (minimise u_s^2 s.t. steady state, C x_s = r, bounds) and an MPC problem over (X, U) with
 the same horizon, weights, bounds and terminal set, parameters only in affine places so CVXPY
@@ -103,12 +108,17 @@ def run(quick: bool = False, config: Config | None = None) -> dict[str, Any]:
 
     lmpc = LinearMpcController(config, offset_free=False)
     free = LinearMpcController(biased, offset_free=True)
-    always_osqp = LinearMpcController(config.replace("mpc", explicit_shortcut=False), offset_free=False)
-    lmpc_t, free_t, osqp_t = [], [], []
+    with_osqp = LinearMpcController(config.replace("mpc", qp_solver="osqp"), offset_free=False)
+    no_shortcut = LinearMpcController(config.replace("mpc", explicit_shortcut=False), offset_free=False)
+    osqp_no_shortcut = LinearMpcController(config.replace("mpc", explicit_shortcut=False, qp_solver="osqp"),
+                                           offset_free=False)
+    contenders = {"targets_and_four_qps": lmpc, "targets_and_four_qps_osqp": with_osqp,
+                  "targets_and_four_qps_no_shortcut": no_shortcut,
+                  "targets_and_four_qps_osqp_no_shortcut": osqp_no_shortcut, "offset_free_step": free}
+    times: dict[str, list[float]] = {key: [] for key in contenders}
     for _ in range(repeats):
-        lmpc_t += _replay(lmpc, states, references)
-        free_t += _replay(free, states, references)
-        osqp_t += _replay(always_osqp, states, references)
+        for key, controller in contenders.items():  # interleaved, so load changes hit all alike
+            times[key] += _replay(controller, states, references)
 
     # Estimator update alone (every configured subsystem), on the same measurements.
     est_t = []
@@ -121,14 +131,22 @@ def run(quick: bool = False, config: Config | None = None) -> dict[str, Any]:
                 e.update(subsystem_state(x, e.system.spec), 0.0)
             est_t.append(time.perf_counter() - tic)
 
-    # How often each law ran in the lmpc replay.
+    # How often each solver ran in the lmpc replay, and how far its inputs are from OSQP's.
     lmpc.reset()
-    explicit = solved = 0
+    no_shortcut.reset()
+    osqp_no_shortcut.reset()
+    solvers: dict[str, int] = {}
+    active_set_iterations = []
+    worst_input_difference = 0.0
     for k, (x, ref) in enumerate(zip(states, references)):
         lmpc.step(0.2 * k, x, ref)
         for s in lmpc.last_subsystem_steps.values():
-            explicit += s.explicit
-            solved += (not s.explicit)
+            solvers[s.solver] = solvers.get(s.solver, 0) + 1
+            if s.solver == "active-set":
+                active_set_iterations.append(s.iterations)
+        mine = no_shortcut.step(0.2 * k, x, ref).subsystem_inputs
+        theirs = osqp_no_shortcut.step(0.2 * k, x, ref).subsystem_inputs
+        worst_input_difference = max(worst_input_difference, max(abs(mine[n] - theirs[n]) for n in mine))
 
     peer = CvxpyLinearMpc(lmpc)
     peer_steps = 20 if quick else 100
@@ -138,22 +156,26 @@ def run(quick: bool = False, config: Config | None = None) -> dict[str, Any]:
         peer.step(x, ref)
         peer_t.append(time.perf_counter() - tic)
 
-    result = {
-        "targets_and_four_qps": _stats(lmpc_t),
-        "targets_and_four_qps_no_shortcut": _stats(osqp_t),
-        "estimator_update": _stats(est_t),
-        "offset_free_step": _stats(free_t),
-        "cvxpy_osqp_dpp_step": _stats(peer_t),
-        "subsystem_solves": {"explicit": explicit, "osqp": solved},
-    }
-    result["speedup_vs_cvxpy"] = result["cvxpy_osqp_dpp_step"]["median_us"] / result["targets_and_four_qps"]["median_us"]
+    result: dict[str, Any] = {key: _stats(t) for key, t in times.items()}
+    result["estimator_update"] = _stats(est_t)
+    result["cvxpy_osqp_dpp_step"] = _stats(peer_t)
+    result["subsystem_solves"] = solvers
+    result["active_set_iterations"] = {
+        "median": float(np.median(active_set_iterations)) if active_set_iterations else 0.0,
+        "max": int(max(active_set_iterations, default=0))}
+    result["max_input_difference_active_set_vs_osqp"] = worst_input_difference
+    median = result["targets_and_four_qps"]["median_us"]
+    result["speedup_vs_cvxpy"] = result["cvxpy_osqp_dpp_step"]["median_us"] / median
+    result["speedup_vs_osqp"] = result["targets_and_four_qps_osqp"]["median_us"] / median
     print("linear MPC, per control step over the 'MPC' path (bias -0.1), wall time in microseconds")
-    for key in ("targets_and_four_qps", "targets_and_four_qps_no_shortcut", "estimator_update",
-                "offset_free_step", "cvxpy_osqp_dpp_step"):
+    for key in (*contenders, "estimator_update", "cvxpy_osqp_dpp_step"):
         s = result[key]
-        print(f"  {key:34s} median {s['median_us']:10.1f}   p99 {s['p99_us']:10.1f}   (n={s['n']})")
-    print(f"  subsystem steps solved explicitly {explicit}, by OSQP {solved}")
-    print(f"  speed-up of the four QPs + targets over CVXPY + OSQP (DPP): {result['speedup_vs_cvxpy']:.1f}x")
+        print(f"  {key:38s} median {s['median_us']:10.1f}   p99 {s['p99_us']:10.1f}   (n={s['n']})")
+    print(f"  subsystem steps by solver: {solvers}; active-set iterations median "
+          f"{result['active_set_iterations']['median']:.0f}, max {result['active_set_iterations']['max']}")
+    print(f"  largest input difference, active set vs OSQP (no shortcut): {worst_input_difference:.2e}")
+    print(f"  speed-up of the four QPs + targets over CVXPY + OSQP (DPP): {result['speedup_vs_cvxpy']:.1f}x; "
+          f"over the same controller with OSQP: {result['speedup_vs_osqp']:.1f}x")
     return result
 
 

@@ -97,6 +97,14 @@ class MpcSettings:
     """Skip OSQP when the LQR plan satisfies every constraint: it is then the QP's exact optimum."""
     max_iter: int = 4000
     """OSQP iteration cap per solve."""
+    qp_solver: Literal["active-set", "osqp"] = "active-set"
+    """The nominal QP's solver: active-set (the warm-started dual active-set method of
+    autopilot/dual_active_set.py, exact on its active set, OSQP only if it does not converge) or
+    osqp (OSQP every time)."""
+    active_set_tolerance: float = 1e-9
+    """Bound violation (as a distance in the QP's variables) the active-set solution may have."""
+    active_set_max_iter: int = 400
+    """Working-set changes per solve before the active-set method gives up and OSQP runs."""
 
     def validate(self) -> None:
         _require(self.horizon >= 1, "horizon", "must be >= 1", self.horizon)
@@ -114,6 +122,11 @@ class MpcSettings:
         _require(self.max_iter >= 1, "max_iter", "must be >= 1", self.max_iter)
         _require(self.refine_eps > 0, "refine_eps", "must be > 0", self.refine_eps)
         _require(self.check_termination >= 1, "check_termination", "must be >= 1", self.check_termination)
+        _require(self.qp_solver in ("active-set", "osqp"), "qp_solver", "must be active-set or osqp",
+                 self.qp_solver)
+        _require(0 < self.active_set_tolerance < 1e-3, "active_set_tolerance", "must be in (0, 1e-3)",
+                 self.active_set_tolerance)
+        _require(self.active_set_max_iter >= 1, "active_set_max_iter", "must be >= 1", self.active_set_max_iter)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
+from autopilot.dual_active_set import LeastNormPolytopeQp
 from autopilot.steady_state_target import SteadyStateTarget
 from autopilot.subsystem_mpc import SolverSettings, SubsystemMpc, design_subsystem_mpc
 from quadmpc.linearisation import decompose
@@ -47,15 +48,98 @@ def _independent_solve(mpc: SubsystemMpc, x0, reference=0.0):
     return X.value, U.value
 
 
+def _active_constraints(mpc: SubsystemMpc, X, U, tol=1e-6) -> int:
+    """How many input and tilt bounds the plan (X, U) touches."""
+    d = mpc.design
+    count = int(np.sum(np.abs(U - d.input_min) < tol) + np.sum(np.abs(U - d.input_max) < tol))
+    if d.tilt_max is not None:
+        count += int(np.sum(np.abs(np.abs(X[1:, d.system.spec.constrained_state]) - d.tilt_max) < tol))
+    return count
+
+
+@pytest.mark.parametrize("solver, atol", [("active-set", 1e-6), ("osqp", 1e-4)])
 @pytest.mark.parametrize("name", ["x", "y", "z", "yaw"])
-def test_qp_matches_an_independent_solver_with_active_constraints(name):
-    mpc = _mpc(name, explicit_shortcut=False)
+def test_qp_matches_an_independent_solver_with_active_constraints(name, solver, atol):
+    mpc = _mpc(name, explicit_shortcut=False, qp_solver=solver)
     x0 = np.array(START[name])
     step = mpc.step(x0, 0.0)
     X, U = _independent_solve(mpc, x0)
     assert step.status == "optimal"
+    assert step.solver == solver
+    assert _active_constraints(mpc, X, U) >= 1
+    np.testing.assert_allclose(step.predicted_inputs, U, atol=atol)
+    np.testing.assert_allclose(step.predicted_states, X, atol=atol)
+
+
+def test_active_set_warm_start_along_a_closed_loop_matches_the_independent_solver():
+    """Every step of a regulation run (warm-started from the shifted working set) is the optimum."""
+    mpc = _mpc("x", explicit_shortcut=False)
+    s = SYSTEMS["x"]
+    x = np.array(START["x"])
+    checked = 0
+    for k in range(12):
+        step = mpc.step(x, 0.0)
+        assert step.solver == "active-set"
+        if k in (0, 1, 5, 11):
+            X, U = _independent_solve(mpc, x)
+            np.testing.assert_allclose(step.predicted_inputs, U, atol=1e-6)
+            checked += _active_constraints(mpc, X, U) > 0
+        x = s.A @ x + s.B[:, 0] * step.input
+    assert checked >= 2
+
+
+def test_active_set_gives_way_to_osqp_when_it_does_not_converge():
+    mpc = _mpc("x", explicit_shortcut=False, active_set_max_iter=1)
+    x0 = np.array(START["x"])
+    step = mpc.step(x0, 0.0)
+    assert step.status == "optimal" and step.solver == "osqp-fallback"
+    assert "max_iter" in step.detail
+    _, U = _independent_solve(mpc, x0)
     np.testing.assert_allclose(step.predicted_inputs, U, atol=1e-4)
-    np.testing.assert_allclose(step.predicted_states, X, atol=1e-4)
+
+
+def _clarabel_least_norm(A, lower, upper):
+    c = cp.Variable(A.shape[1])
+    finite = np.isfinite(lower)
+    cons = [A @ c <= upper] + ([A[finite] @ c >= lower[finite]] if finite.any() else [])
+    cp.Problem(cp.Minimize(cp.sum_squares(c)), cons).solve(solver="CLARABEL", tol_gap_abs=1e-12,
+                                                           tol_gap_rel=1e-12, tol_feas=1e-12)
+    return c.value
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dual_active_set_is_the_least_norm_point_of_random_polytopes(seed):
+    rng = np.random.default_rng(seed)
+    n, m = 12, 30
+    A = rng.normal(size=(m, n))
+    centre = A @ rng.normal(size=n)  # a point inside, so the polytope is not empty
+    lower, upper = centre - rng.uniform(0.1, 1.0, m), centre + rng.uniform(0.1, 1.0, m)
+    lower[rng.random(m) < 0.3] = -np.inf
+    qp = LeastNormPolytopeQp(A)
+    got = qp.solve(lower, upper)
+    assert got.status == "solved" and len(got.active_rows) >= 1
+    np.testing.assert_allclose(got.x, _clarabel_least_norm(A, lower, upper), atol=1e-6)
+    # KKT: x = sum_j u_j sigma_j a_j with u >= 0, the working rows at their bounds.
+    np.testing.assert_allclose(got.x, A[got.active_rows].T @ (got.active_signs * got.multipliers), atol=1e-9)
+    assert np.all(got.multipliers >= -1e-12)
+    # Warm-started from its own answer, from a superset and from a useless set: the same point.
+    for rows, signs in [(got.active_rows, got.active_signs),
+                        (np.arange(min(m, n)), np.ones(min(m, n))),
+                        (np.array([0, 0, m + 5]), np.array([1.0, 1.0, -1.0]))]:
+        again = qp.solve(lower, upper, rows, signs)
+        assert again.status == "solved"
+        np.testing.assert_allclose(again.x, got.x, atol=1e-9)
+
+
+def test_dual_active_set_reports_an_empty_polytope():
+    A = np.array([[1.0, 0.0], [1.0, 1e-3], [0.0, 1.0]])
+    got = LeastNormPolytopeQp(A).solve(np.array([1.0, -np.inf, -1.0]), np.array([np.inf, 0.0, 1.0]))
+    assert got.status == "infeasible"
+
+
+def test_unconstrained_polytope_gives_the_origin():
+    got = LeastNormPolytopeQp(np.eye(3)).solve(-np.ones(3), np.ones(3))
+    assert got.status == "solved" and got.iterations == 0 and np.all(got.x == 0.0)
 
 
 def test_unconstrained_case_is_the_dense_kkt_solution():
