@@ -60,10 +60,7 @@ def test_every_controller_has_the_same_signature() -> None:
     config = load_config(None)
     scenario = make_scenario("hover")
     for name in CONTROLLER_NAMES:
-        try:
-            controller = make_controller(name, config)
-        except ModuleNotFoundError:
-            pytest.skip(f"{name} not built yet")
+        controller = make_controller(name, config)
         params = list(inspect.signature(controller.step).parameters)
         assert params == ["t_s", "measured_state", "reference"], (name, params)
         step = controller.step(0.0, scenario.initial_state, scenario.reference(0.0))
