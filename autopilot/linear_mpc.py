@@ -2,6 +2,14 @@
 
 `lmpc` feeds each subsystem MPC the measured state; `offset-free` first runs each configured
 subsystem's state-and-disturbance estimator and gives the MPC (target and QP) the estimates.
+
+The MPCs plan |alpha|, |beta| <= tilt_max_rad - tilt_margin_rad (config.mpc). The linear
+subsystem models leave out the couplings between the axes (yaw turning the lateral axes, the
+gyroscopic terms, the thrust change under a vertical command); on the nonlinear plant a plan that
+rides the bound and brakes at full input to stop there overshoots it by up to 0.93e-3 rad
+(measured in regulation with all four axes moving, no margin; 0 on the single-axis step and the
+"MPC" path). The default margin 1.5e-3 rad covers that with 0.6e-3 to spare: the plant then holds
+0.035 rad at every step (worst 0.0344 in regulation, 0.0335 on the path).
 """
 
 from __future__ import annotations
@@ -59,7 +67,8 @@ class LinearMpcController:
                     observer_poles=poles)
             lo, hi = bounds[name]
             design = design_subsystem_mpc(system, np.diag(weights[name]), mpc.r, mpc.horizon, lo, hi,
-                                          mpc.tilt_max_rad, use_terminal_set=mpc.terminal_set)
+                                          mpc.tilt_max_rad - mpc.tilt_margin_rad,
+                                          use_terminal_set=mpc.terminal_set)
             self.mpcs[name] = SubsystemMpc(design, solver, soft_penalty=mpc.soft_penalty, disturbance_input=B_d)
         self.reset()
 

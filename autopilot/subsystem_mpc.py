@@ -15,14 +15,24 @@ a scaled invariant set of a linear loop is still invariant, so the terminal ingr
 
 How it is solved, and why it is fast:
 - The QP is condensed around the LQR law (du_k = K dx_k + c_k, the N corrections c are the only
-  variables; see SubsystemMpc) and set up in OSQP once; a step only updates l and u, which are
-  affine in dx_0 and the target. Its Hessian is a multiple of the identity.
-- Before calling OSQP the step checks, with one small matrix-vector product, whether c = 0 (the
-  LQR plan, the unconstrained optimum because P solves the DARE) satisfies every constraint. If
-  it does, it *is* the QP's solution and no solver runs.
-- Fallback chain, never raising: nominal QP -> soft QP (no terminal set, the state constraints
-  relaxed by one slack per row with an exact L1 penalty) -> saturated LQR. The step says which
-  law was used.
+  variables; see SubsystemMpc) and set up once; a step only changes the row bounds, which are
+  affine in dx_0 and the target. Its Hessian is a multiple of the identity and its gradient is
+  zero, so the QP is the least-norm point of a polytope.
+- Before any solver runs the step checks, with one small matrix-vector product, whether c = 0
+  (the LQR plan, the unconstrained optimum because P solves the DARE) satisfies every
+  constraint. If it does, it *is* the QP's solution.
+- Otherwise the dual active-set method of autopilot/dual_active_set.py solves it, warm-started
+  from the previous working set shifted by one step (usually already optimal: one Cholesky
+  factorisation of at most N x N), exactly on its active set. If it does not converge in
+  `active_set_max_iter` working-set changes, OSQP (set up once, polished) solves the same QP and
+  the step's `solver` says "osqp-fallback". `qp_solver="osqp"` uses OSQP every time.
+- Fallback chain, never raising: nominal QP -> soft QP (OSQP; no terminal set, the state
+  constraints relaxed by one slack per row with an exact L1 penalty) -> saturated LQR. The step
+  says which law and which solver were used.
+
+The tilt bound given to `design_subsystem_mpc` is the one planned with; the controller
+(autopilot/linear_mpc.py) passes tilt_max_rad - tilt_margin_rad so the nonlinear plant, which the
+linear model predicts imperfectly, stays within tilt_max_rad.
 """
 
 from __future__ import annotations

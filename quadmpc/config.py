@@ -75,6 +75,12 @@ class MpcSettings:
     """Input weight, the same on every subsystem."""
     tilt_max_rad: float = 0.035
     """|alpha|, |beta| bound that keeps the linearisation valid (about 2 degrees)."""
+    tilt_margin_rad: float = 1.5e-3
+    """The MPC plans |alpha|, |beta| <= tilt_max_rad - tilt_margin_rad, so that the nonlinear plant,
+    which the linear subsystem models predict imperfectly, stays within tilt_max_rad. Measured
+    without margin: the worst closed-loop tilt past the planned bound is 0.93e-3 rad (regulation,
+    all four axes at once: a 1.2e-3 rad/s pitch-rate prediction error while the plan brakes at full
+    input to stop at the bound), about the same for margins up to 1e-3; 1.5e-3 leaves 0.6e-3 rad."""
     input_x: tuple[float, float] = (-0.3, 0.3)
     input_y: tuple[float, float] = (-0.3, 0.3)
     input_z: tuple[float, float] = (-0.2, 0.3)
@@ -113,6 +119,8 @@ class MpcSettings:
             _require(len(q) == n and all(w >= 0 for w in q), name, f"must be {n} weights >= 0", q)
         _require(self.r > 0, "r", "must be > 0", self.r)
         _require(0 < self.tilt_max_rad < math.pi / 2, "tilt_max_rad", "must be in (0, pi/2)", self.tilt_max_rad)
+        _require(0 <= self.tilt_margin_rad < self.tilt_max_rad, "tilt_margin_rad",
+                 "must be >= 0 and below tilt_max_rad", self.tilt_margin_rad)
         for name in ("input_x", "input_y", "input_z", "input_yaw"):
             lo, hi = getattr(self, name)
             _require(lo < 0 < hi, name, "must be (min < 0, max > 0)", (lo, hi))

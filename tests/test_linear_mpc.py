@@ -15,12 +15,14 @@ from quadmpc.vehicle import I_ALPHA, I_BETA, I_GAMMA, I_X, I_Y, I_Z, N_STATES
 
 TS = 0.2
 # The linear subsystem models leave out the gyroscopic coupling and the thrust change under a
-# vertical command, so on the nonlinear plant a plan riding the tilt bound can overshoot it by a
-# little; the soft QP keeps that small.
-NONLINEAR_TILT_SLACK = 1.5e-3
+# vertical command, so on the nonlinear plant a plan riding the tilt bound overshoots it by up to
+# 0.93e-3 rad; the MPC plans within tilt_max_rad - tilt_margin_rad (1.5e-3) so that the plant
+# holds tilt_max_rad itself, to the solver's tolerance.
+TILT_TOLERANCE = 1e-6
 
 # Regression bounds, measured with the defaults (RMS position error over the 40 s "MPC" path):
-# lmpc without bias x 0.598, y 0.458, z 0.0137; offset-free with bias -0.1 z 0.0144.
+# lmpc without bias x 0.603, y 0.466, z 0.0137; offset-free with bias -0.1 z 0.0144. (Before the
+# tilt margin: x 0.598, y 0.458; the bounds were set then and are kept.)
 PATH_RMS_BOUND = {"x": 0.62, "y": 0.48, "z": 0.016}
 OFFSET_FREE_PATH_RMS_Z_BOUND = 0.017
 
@@ -55,7 +57,7 @@ def test_regulation_on_the_nonlinear_plant(config):
     assert np.all(np.abs(err[late]) <= 0.02 * start)
     settle = [record.t_s[np.where(np.abs(err[:, i]) > 0.02 * start[i])[0][-1] + 1] for i in range(3)]
     assert settle[2] < settle[0] and settle[2] < settle[1]
-    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + NONLINEAR_TILT_SLACK
+    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + TILT_TOLERANCE
     inputs = record.subsystem_inputs
     assert np.all(inputs[:, :2] >= -0.3 - 1e-9) and np.all(inputs[:, :2] <= 0.3 + 1e-9)
     assert np.all(inputs[:, 2] >= -0.2 - 1e-9) and np.all(inputs[:, 2] <= 0.3 + 1e-9)
@@ -69,6 +71,18 @@ def test_tracking_a_constant_reference_like_regulation(config):
     record = run_closed_loop(config, "step", "lmpc", target=(2.0, 2.0, 2.0, 0.0))
     err = _position_error(record)
     assert np.all(np.abs(err[record.t_s >= 8.0 - 1e-9]) <= 0.04)
+    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + TILT_TOLERANCE
+
+
+@pytest.mark.slow
+def test_the_tilt_margin_is_what_keeps_the_plant_inside_the_bound(config):
+    """Without the margin the nonlinear plant overshoots the planned bound in regulation (the
+    linear models' mismatch); with it, the plant stays inside the bound itself."""
+    design = make_linear_controller(config, offset_free=False).mpcs["x"].design
+    assert design.tilt_max == pytest.approx(config.mpc.tilt_max_rad - config.mpc.tilt_margin_rad)
+    without = run_closed_loop(config.replace("mpc", tilt_margin_rad=0.0), "regulation", "lmpc")
+    overshoot = np.max(np.abs(without.state[:, [I_ALPHA, I_BETA]])) - 0.035
+    assert 1e-4 < overshoot < config.mpc.tilt_margin_rad
 
 
 @pytest.mark.slow
@@ -78,7 +92,7 @@ def test_mpc_path_regression(config):
     rms = np.sqrt(np.mean(_position_error(record) ** 2, axis=0))
     for i, axis in enumerate("xyz"):
         assert rms[i] <= PATH_RMS_BOUND[axis], (axis, rms[i])
-    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + NONLINEAR_TILT_SLACK
+    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + TILT_TOLERANCE
     assert record.status.count("optimal") == record.n_steps
 
 
@@ -114,6 +128,7 @@ def test_offset_free_mpc_path_with_bias(config):
     initial_drop = -np.min(err[record.t_s <= 5.0, 2])
     assert 0.0 < initial_drop <= 0.06  # measured 0.054 m with the Kalman defaults
     assert np.sqrt(np.mean(err[:, 0] ** 2)) <= PATH_RMS_BOUND["x"]
+    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + TILT_TOLERANCE
 
 
 @pytest.mark.slow
