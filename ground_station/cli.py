@@ -70,6 +70,7 @@ def run_export(args: argparse.Namespace) -> int:
 def run_logger(args: argparse.Namespace) -> int:
     from ground_station.flight_log import FlightLogError
     from ground_station.logger import FlightLogger
+    from quadmpc.telemetry import SessionWaitInterrupted
 
     vehicle = args.vehicle
     args.vehicle = None  # the filter is ours; do not let it set the MAVLink system id
@@ -82,7 +83,7 @@ def run_logger(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    logger = FlightLogger(args.log, config.zenoh, vehicle)
+    logger = FlightLogger(args.log, config.zenoh, vehicle, stop_waiting=stop)
     reason = "error"
     try:
         try:
@@ -90,6 +91,10 @@ def run_logger(args: argparse.Namespace) -> int:
         except FlightLogError as exc:
             print(f"quadmpc ground-station: {exc}", file=sys.stderr)
             return 2
+        except SessionWaitInterrupted:
+            print(f"quadmpc ground-station: {received_signal[0]} before the Zenoh router was reached; nothing logged",
+                  file=sys.stderr)
+            return 0
         except Exception as exc:  # zenoh.ZError: an endpoint in use or malformed, a router refused
             print(f"quadmpc ground-station: Zenoh did not open: {exc}", file=sys.stderr)
             return 2

@@ -20,8 +20,8 @@ from typing import Any
 
 from ground_station.flight_log import MALFORMED_KEPT_PER_RUN, insert_sql, last_sequences, open_log
 from quadmpc.config import ZenohSettings
-from quadmpc.telemetry import KEY_PREFIX, LIVELINESS_TOPIC, TOPIC_LIST, TelemetrySchemaError, decode_sample, \
-    zenoh_config
+from quadmpc.telemetry import KEY_PREFIX, LIVELINESS_TOPIC, TOPIC_LIST, SessionWaitInterrupted, TelemetrySchemaError, \
+    decode_sample, open_session
 
 _LIVE = "\x00live"
 """Queue tag of a liveliness event (never a valid key, so it cannot collide with a sample)."""
@@ -57,13 +57,16 @@ class FlightLogger:
     """
 
     def __init__(self, log_path: str | Path, settings: ZenohSettings, vehicle: int | None = None, *,
-                 flush_interval_s: float = 0.05, batch_max: int = 20000) -> None:
+                 flush_interval_s: float = 0.05, batch_max: int = 20000,
+                 stop_waiting: threading.Event | None = None) -> None:
         self.log_path = Path(log_path)
         self.settings = settings
         self.vehicle = vehicle
         self.flush_interval_s = flush_interval_s
         self.batch_max = batch_max
         self.stats = LoggerStats()
+        self.stop_waiting = stop_waiting
+        """Set it to give up waiting for a Zenoh router in `start()` (client mode)."""
         self.run_id: int | None = None
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
         self._stopping = threading.Event()
@@ -94,9 +97,10 @@ class FlightLogger:
         return f"{KEY_PREFIX}/{'*' if self.vehicle is None else self.vehicle}/**"
 
     def start(self) -> None:
-        """Open the log and the Zenoh session; return once both are ready to receive."""
-        import zenoh
+        """Open the log and the Zenoh session; return once both are ready to receive.
 
+        In client mode this waits for the router (raising SessionWaitInterrupted if
+        `stop_waiting` is set meanwhile); the log's run row says how the run ended either way."""
         self._writer = threading.Thread(target=self._write_loop, name="flight-log-writer", daemon=True)
         self._writer.start()
         self._ready.wait()
@@ -104,13 +108,14 @@ class FlightLogger:
             self._writer.join()
             raise self._writer_error
         try:
-            self._session = zenoh.open(zenoh_config(self.settings, listen_by_default=True))
+            self._session = open_session(self.settings, listen_by_default=True, stop=self.stop_waiting)
             self._session.declare_subscriber(self.key_expr, self._on_sample)
             vehicle = "*" if self.vehicle is None else str(self.vehicle)
             self._session.liveliness().declare_subscriber(
                 f"{KEY_PREFIX}/{vehicle}/*/{LIVELINESS_TOPIC}", self._on_liveliness, history=True)
-        except BaseException:
-            self._stop_reason = "zenoh failed to open"
+        except BaseException as exc:
+            self._stop_reason = "stopped waiting for the router" if isinstance(exc, SessionWaitInterrupted) \
+                else "zenoh failed to open"
             self._close_session()
             self._stopping.set()
             self._writer.join()

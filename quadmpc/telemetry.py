@@ -37,6 +37,7 @@ import logging
 import math
 import secrets
 import struct
+import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -537,15 +538,18 @@ def zenoh_config(settings: ZenohSettings, *, listen_by_default: bool = False) ->
     Multicast and gossip scouting are off; the listen and connect endpoints are exactly those
     of `settings`. With neither given, a peer that is `listen_by_default` (the ground station)
     listens on `DEFAULT_ENDPOINT` and any other peer connects there; a client with no connect
-    endpoint looks for its router at `DEFAULT_ENDPOINT`. A client waits for its router
-    (``zenoh.open`` blocks until it is reached) instead of failing at once; every session
-    retries a lost connection within 0.5 s, so a restarted ground station is rejoined quickly.
+    endpoint looks for its router at `DEFAULT_ENDPOINT`, and listens nowhere (clients do not).
+    Every session retries a lost connection within 0.5 s, so a restarted ground station or
+    router is rejoined quickly. A client is not told to wait for its router here: Zenoh's own
+    wait (``connect/timeout_ms: -1``) retries only the first endpoint, forever, even when a later
+    one is up; `open_session` waits instead, trying every endpoint in turn.
     """
     import zenoh
 
     listen, connect = list(settings.listen), list(settings.connect)
     if settings.mode == "client":
         connect = connect or [DEFAULT_ENDPOINT]
+        listen = []
     elif not listen and not connect:
         if listen_by_default:
             listen = [DEFAULT_ENDPOINT]
@@ -564,10 +568,37 @@ def zenoh_config(settings: ZenohSettings, *, listen_by_default: bool = False) ->
     # the publisher's sender thread ever waits; the control loop never calls put().
     config.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US))
-    if settings.mode == "client":
-        config.insert_json5("connect/timeout_ms", "-1")
-        config.insert_json5("connect/exit_on_failure", "false")
     return config
+
+
+class SessionWaitInterrupted(RuntimeError):
+    """`open_session` was asked to stop while it still waited for a Zenoh router."""
+
+
+def open_session(settings: ZenohSettings, *, listen_by_default: bool = False,
+                 stop: threading.Event | None = None, retry_s: float = 0.25) -> Any:
+    """A Zenoh session of `zenoh_config(settings)`. A peer opens at once (and connects when it
+    can); a client waits until one of its connect endpoints answers, trying them all in turn
+    every `retry_s`, saying once on stderr that it waits. With `stop` set while waiting it
+    raises SessionWaitInterrupted (a signal handler can set it: the wait is in Python)."""
+    import zenoh
+
+    announced = False
+    while True:
+        try:
+            return zenoh.open(zenoh_config(settings, listen_by_default=listen_by_default))
+        except zenoh.ZError as exc:
+            if settings.mode != "client" or "Unable to connect" not in str(exc):
+                raise
+        if not announced:
+            announced = True
+            endpoints = ", ".join(settings.connect) or DEFAULT_ENDPOINT
+            print(f"telemetry: waiting for a Zenoh router at {endpoints}", file=sys.stderr, flush=True)
+        if stop is not None:
+            if stop.wait(retry_s):
+                raise SessionWaitInterrupted("stopped while waiting for a Zenoh router")
+        else:
+            time.sleep(retry_s)
 
 
 class TelemetryPublisher:
@@ -611,7 +642,7 @@ class TelemetryPublisher:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._pending = False
-        self._session = zenoh.open(zenoh_config(settings))
+        self._session = open_session(settings)
         try:
             self._publishers = {
                 name: self._session.declare_publisher(

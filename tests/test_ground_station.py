@@ -317,6 +317,15 @@ def test_client_without_router_waits_for_it(tmp_path):
         router.wait()
 
 
+def test_sigterm_while_waiting_for_the_router_exits_cleanly(tmp_path):
+    gs = Process([sys.executable, "-m", "ground_station", "--log", str(tmp_path / "never.db"), "--zenoh-mode", "client",
+                  "--zenoh-connect", free_endpoint()], ready="waiting for a Zenoh router")
+    gs.wait_ready()
+    gs.signal(signal.SIGTERM)
+    assert gs.wait(10) == 0
+    assert "SIGTERM before the Zenoh router was reached" in gs.text
+
+
 @pytest.mark.slow
 def test_vehicle_filter_and_several_vehicles(tmp_path):
     endpoint = free_endpoint()

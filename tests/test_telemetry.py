@@ -202,8 +202,7 @@ def test_zenoh_config_stays_on_loopback_without_scouting():
     client = zenoh_config(ZenohSettings(mode="client", connect=("tcp/zenoh:7447",)))
     assert get(client, "mode") == "client"
     assert get(client, "connect/endpoints") == ["tcp/zenoh:7447"]
-    assert get(client, "connect/timeout_ms") == -1
-    assert get(client, "connect/exit_on_failure") is False
+    assert get(zenoh_config(ZenohSettings(mode="client", listen=("tcp/127.0.0.1:9",))), "listen/endpoints") == []
     explicit = zenoh_config(ZenohSettings(listen=("tcp/127.0.0.1:9",)))
     assert get(explicit, "connect/endpoints") == []
 
@@ -279,3 +278,50 @@ def test_bad_payload_is_counted_not_raised_unless_strict(caplog):
     assert pub.dropped["control"] == 1  # after close: counted, never raised
     with pytest.raises(ValueError, match="no topics"):
         TelemetryPublisher(ZenohSettings(listen=(endpoint,)), 1, "ground_station")
+
+
+def router_session(endpoint: str):
+    config = zenoh.Config()
+    config.insert_json5("mode", '"router"')
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    return zenoh.open(config)
+
+
+def test_client_waits_for_its_router_trying_every_endpoint():
+    """Zenoh's own wait would retry the dead first endpoint forever; open_session tries them all."""
+    from quadmpc.telemetry import SessionWaitInterrupted, open_session
+
+    dead, live = free_endpoint(), free_endpoint()
+    settings = ZenohSettings(mode="client", connect=(dead, live))
+    router = router_session(live)
+    try:
+        open_session(settings).close()
+    finally:
+        router.close()
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    with pytest.raises(SessionWaitInterrupted):
+        open_session(ZenohSettings(mode="client", connect=(dead,)), stop=stop)
+
+
+def test_router_path_delivers_in_order():
+    router_endpoint = free_endpoint()
+    router = router_session(router_endpoint)
+    client = ZenohSettings(mode="client", connect=(router_endpoint,))
+    got: list[int] = []
+    try:
+        with zenoh.open(zenoh_config(client)) as session:
+            session.declare_subscriber("quadmpc/**", lambda s: got.append(decode_sample(str(s.key_expr), s.payload.to_bytes()).seq))
+            with TelemetryPublisher(client, 1, "sitl", strict=True) as pub:
+                assert pub.wait_for_subscribers(10.0, ["truth"])
+                for k in range(300):
+                    pub.publish("truth", {"time_usec": k, "t_s": 0.0, "state": np.zeros(12), "rotor_applied": np.zeros(4)})
+                assert pub.wait_until_sent()
+                deadline = time.monotonic() + 5
+                while len(got) < 300 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+    finally:
+        router.close()
+    assert got == list(range(300))
