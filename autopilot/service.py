@@ -30,6 +30,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from autopilot.controller import ControlStep, Controller
+from autopilot.gcs_link import apply_intent
 from autopilot.hil_link import actuator_controls_message, autopilot_heartbeat, course_state, hil_state_fields
 from quadmpc.config import Config
 from quadmpc.flight_record import DISTURBANCE_AXES
@@ -192,7 +193,8 @@ class AutopilotRecord:
 @dataclass(frozen=True)
 class AutopilotOptions:
     scenario: str | None = None
-    """Arm and fly this scenario's reference; None: wait disarmed."""
+    """Arm and fly this scenario's reference; None: wait disarmed for a ground station (the
+    ground-control and API links of autopilot/gcs_link.py run then)."""
     target: tuple[float, float, float, float] | None = None
     lockstep: bool = True
     sim_host: str = "127.0.0.1"
@@ -202,6 +204,12 @@ class AutopilotOptions:
     record_path: str | None = None
     telemetry: bool = True
     """Publish control, estimate, reference, prediction and status on Zenoh when available."""
+    gcs_links: bool = True
+    """Without a scenario: serve ground stations (False: wait disarmed with no links at all)."""
+    gcs: Any = None
+    """autopilot.gcs_link.GcsLinkOptions (None: the defaults, UDP 14550 and 14540 on loopback)."""
+    gcs_settings: Any = None
+    """autopilot.gcs_settings.GcsSettings (None: the defaults)."""
 
 
 class StopRequested(Exception):
@@ -250,6 +258,7 @@ class AutopilotService:
         self.next_heartbeat = 0.0
         self.telemetry = _open_telemetry(config, "autopilot") if options.telemetry else None
         self.stop = StopFlag()
+        self.ground_control = _open_ground_control(config, controller_name, options, err)
 
     def log(self, text: str) -> None:
         self.record.events.append(text)
@@ -289,6 +298,14 @@ class AutopilotService:
         state = course_state(fields, self.home, self.previous_state)
         self.previous_state = state
         tic = time.perf_counter()
+        if self.ground_control is not None:
+            # The ground station's modes decide armed and reference; a rebuilt controller (PARAM_SET)
+            # is swapped in here, between two steps. Never blocks: the links have their own thread.
+            intent = self.ground_control.on_state(t_us, state, self.core.command)
+            apply_intent(self.core, intent)
+            if intent.controller is not None:
+                self.controller_name = intent.controller_name
+                self.log(f"controller {intent.controller_name} rebuilt from new parameters, swapped in")
         decision = self.core.on_state(t_us, state)
         wall = time.perf_counter() - tic
         frame = self.link.pack(actuator_controls_message(t_us, decision.rotor_command, decision.armed,
@@ -379,9 +396,31 @@ class AutopilotService:
         return merged
 
     def close(self) -> None:
+        if self.ground_control is not None:
+            self.ground_control.close()
         self.link.close()
         if self.telemetry is not None:
             self.telemetry.close()
+
+
+def _open_ground_control(config: Config, controller_name: str, options: AutopilotOptions, err: TextIO) -> Any:
+    """The ground-control and API links (a session without a scenario), started; else None."""
+    if options.scenario is not None or not options.gcs_links:
+        return None
+    from autopilot.gcs_link import GcsLinkOptions, GroundControl
+    from autopilot.gcs_settings import GcsSettings
+    from autopilot.signing import load_signing_key
+
+    settings = options.gcs_settings or GcsSettings()
+    key = load_signing_key(settings.signing_key_file, settings.signing_key_env)
+    gc = GroundControl(config, settings, options.gcs or GcsLinkOptions(), controller_name=controller_name,
+                       signing_key=key, err=err)
+    gc.start()
+    links = ", ".join(f"{link.name} udp:{link.endpoint.address[0]}:{link.endpoint.address[1]}"
+                      f" -> {'udp:%s:%d' % link.target if link.target else 'whoever speaks'}" for link in gc.links)
+    signing = f", signing on (key {key.fingerprint} from {key.source})" if key is not None else ""
+    print(f"autopilot: ground-control links {links}{signing}", file=err, flush=True)
+    return gc
 
 
 def _open_telemetry(config: Config, service: str) -> Any:

@@ -9,7 +9,8 @@ from quadmpc.cli import add_flight_options, add_zenoh_options, config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_flight_options(parser)
+    # No scenario by default: a ground-station session on the ground plane, as the autopilot waits for one.
+    add_flight_options(parser, scenario_default=None)
     add_zenoh_options(parser)
     parser.add_argument("--sim-host", metavar="ADDR", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--sim-port", type=int, metavar="PORT",

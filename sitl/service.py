@@ -38,17 +38,22 @@ from quadmpc.mavlink_transport import Address, SITL_COMPONENT_ID, UdpMavlinkEndp
 from quadmpc.scenarios import make_scenario
 from quadmpc.vehicle import N_ROTORS, N_STATES, FloatArray
 from sitl.hil_link import ActuatorCommand, actuator_command_from_message, hil_state_message, simulator_heartbeat
+from sitl.ground import ground_contact
 from sitl.plant import Plant
 
 HEARTBEAT_PERIOD_S = 1.0
 EXIT_NO_AUTOPILOT = 4
+GROUND_SESSION_END_USEC = 2**62
+"""A ground-station session runs until a signal stops it."""
 
 
 @dataclass(frozen=True)
 class SitlOptions:
     """What the command line adds to the configuration."""
 
-    scenario: str = "mpc-path"
+    scenario: str | None = "mpc-path"
+    """The course's scenario (its groundless world); None: a ground-station session, the vehicle at
+    rest on the ground plane at home (sitl/ground.py), flying until stopped (or --duration)."""
     target: tuple[float, float, float, float] | None = None
     duration_s: float | None = None
     """Simulated flight length; None = the scenario's. Rounded up to whole control periods."""
@@ -124,9 +129,12 @@ class Simulator:
     Pure: it advances only when told to. The physics is RK4 at config.sitl.physics_rate_hz.
     """
 
-    def __init__(self, config: Config, initial_state: FloatArray) -> None:
+    def __init__(self, config: Config, initial_state: FloatArray, ground: bool = False) -> None:
         settings = dataclasses.replace(config.plant, integrator="rk4", physics_rate_hz=config.sitl.physics_rate_hz)
         self.config = config
+        self.ground = ground
+        """Model the ground plane z = 0 (ground-station sessions); the course's scenarios have none."""
+        self.on_ground = ground
         self.plant = Plant(config.vehicle, initial_state, config.disturbance, config.noise, settings)
         self.period_us = int(round(1e6 / config.sitl.state_rate_hz))
         self.time_usec = 0
@@ -150,6 +158,8 @@ class Simulator:
     def advance(self) -> None:
         """One state period of physics with the held command."""
         self.plant.advance(self.held_command, self.period_us * 1e-6)
+        if self.ground:
+            self.plant.state, self.on_ground = ground_contact(self.plant.state)
         self.time_usec += self.period_us
 
 
@@ -199,9 +209,16 @@ class SitlService:
         self.config = config
         self.options = options
         self.out, self.err = out, err
-        scenario = make_scenario(options.scenario, options.target)
-        self.sim = Simulator(config, scenario.initial_state)
-        self.end_usec = end_time_usec(config, scenario.default_duration_s, options.duration_s)
+        if options.scenario is None:
+            # A ground-station session: at rest on the ground at home, until stopped.
+            self.sim = Simulator(config, np.zeros(N_STATES), ground=True)
+            self.end_usec = (GROUND_SESSION_END_USEC if options.duration_s is None
+                             else end_time_usec(config, 0.0, options.duration_s))
+        else:
+            scenario = make_scenario(options.scenario, options.target)
+            self.sim = Simulator(config, scenario.initial_state)
+            self.end_usec = end_time_usec(config, scenario.default_duration_s, options.duration_s)
+        self.was_on_ground = self.sim.on_ground
         self.system_id = config.link.system_id
         self.link = UdpMavlinkEndpoint(options.host, options.port, self.system_id, SITL_COMPONENT_ID)
         self.peer: Address | None = None
@@ -337,7 +354,7 @@ class SitlService:
                 self.next_status_wall = now + 1.0
                 link = self.link.counters
                 self.telemetry.publish("status", {
-                    "time_usec": t_us, "t_s": t_us * 1e-6, "scenario": self.options.scenario,
+                    "time_usec": t_us, "t_s": t_us * 1e-6, "scenario": self.options.scenario or "",
                     "clock": self.options.clock, "rotor_bias": bias,
                     "physics_rate_hz": self.config.sitl.physics_rate_hz,
                     "state_rate_hz": self.config.sitl.state_rate_hz, "motors_running": sim.motors_running,
@@ -402,13 +419,13 @@ class SitlService:
             now = time.monotonic()
             self._heartbeat_if_due(now)
             self._progress(now)
-            self.sim.advance()
+            self._advance()
 
     def run_realtime(self) -> None:
         # Wait (as lockstep does) for the first answer, so nobody's vehicle falls before take-off.
         latency = self._answer_in_lockstep()
         self._record_row(latency)
-        self.sim.advance()
+        self._advance()
         period_wall = self.sim.period_us * 1e-6 / self.options.speed
         next_tick = time.monotonic()
         while self.sim.time_usec < self.end_usec:
@@ -441,7 +458,7 @@ class SitlService:
             self._record_row(latency)
             self._heartbeat_if_due(now)
             self._progress(now)
-            self.sim.advance()
+            self._advance()
             next_tick = deadline
             if time.monotonic() > next_tick + period_wall:
                 # We fell more than a period behind: count it and do not try to catch up in a burst.
@@ -449,6 +466,13 @@ class SitlService:
                 next_tick = time.monotonic()
         if self.pending_control is not None:  # the last control step never answered
             self.counters.control_deadline_misses += 1
+
+    def _advance(self) -> None:
+        """One state period of physics; on the ground plane, lift-off and touchdown are reported."""
+        self.sim.advance()
+        if self.sim.on_ground != self.was_on_ground:
+            self.was_on_ground = self.sim.on_ground
+            self.log(f"{'touchdown' if self.sim.on_ground else 'lift-off'} at t = {self.sim.time_usec * 1e-6:.2f} s")
 
     def all_counters(self) -> dict[str, int]:
         merged = {f"link_{k}": v for k, v in self.link.counters.as_dict().items()}
@@ -485,8 +509,10 @@ def run_sitl(config: Config, options: SitlOptions, out: TextIO = sys.stdout, err
     """
     service = SitlService(config, options, out, err)
     host, port = service.link.address
+    until = ("ground-station session on the ground plane, until stopped" if service.end_usec == GROUND_SESSION_END_USEC
+             else f"until t = {service.end_usec * 1e-6:.2f} s")
     print(f"sitl: listening on udp:{host}:{port} (system id {service.system_id}, {options.clock}"
-          f"{'' if options.clock == 'lockstep' else f' x{options.speed:g}'}, until t = {service.end_usec * 1e-6:.2f} s)",
+          f"{'' if options.clock == 'lockstep' else f' x{options.speed:g}'}, {until})",
           file=out, flush=True)
 
     previous = {s: signal.signal(s, service.stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}

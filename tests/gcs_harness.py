@@ -162,3 +162,66 @@ class GcsClient:
 
     def close(self) -> None:
         self.conn.close()
+
+
+class ProcessVehicle:
+    """The real thing: `python -m sitl` (no scenario: the ground plane, real time) and
+    `python -m autopilot` (no scenario: waiting for a ground station), as two processes on loopback.
+
+    `gcs_port` and `api_port` are where the autopilot's two links send. Both processes are
+    stopped (SIGTERM, then kill) by `close`; their stderr is kept in `tmp`.
+    """
+
+    def __init__(self, tmp, gcs_port: int = 0, api_port: int = 0, speed: float = 1.0,
+                 autopilot_args: tuple[str, ...] = (), env: dict[str, str] | None = None) -> None:
+        import os
+        import re
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        root = Path(__file__).resolve().parent.parent
+        self.tmp = Path(tmp)
+        self.sitl_err = self.tmp / "sitl.err"
+        self.autopilot_err = self.tmp / "autopilot.err"
+        environment = dict(os.environ, **(env or {}))
+        self.procs: list[subprocess.Popen] = []
+        sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--sim-port", "0", "--no-telemetry",
+                                 "--clock", "realtime", "--speed", str(speed)],
+                                cwd=root, stdout=subprocess.PIPE, stderr=open(self.sitl_err, "w"), text=True,
+                                env=environment)
+        self.procs.append(sitl)
+        line = sitl.stdout.readline()
+        match = re.search(r"listening on udp:127\.0\.0\.1:(\d+)", line)
+        if not match:
+            self.close()
+            raise RuntimeError(f"sitl did not start: {line!r} {self.sitl_err.read_text()}")
+        self.sim_port = int(match.group(1))
+        autopilot = subprocess.Popen([sys.executable, "-m", "autopilot", "--sim-port", str(self.sim_port),
+                                      "--no-telemetry", "--clock", "realtime", "--gcs-port", str(gcs_port),
+                                      "--api-port", str(api_port), *autopilot_args],
+                                     cwd=root, stdout=subprocess.DEVNULL, stderr=open(self.autopilot_err, "w"),
+                                     text=True, env=environment)
+        self.procs.append(autopilot)
+
+    def logs(self) -> str:
+        return f"--- sitl\n{self.sitl_err.read_text()}\n--- autopilot\n{self.autopilot_err.read_text()}"
+
+    def alive(self) -> bool:
+        return all(p.poll() is None for p in self.procs)
+
+    def close(self) -> None:
+        import signal
+        import subprocess
+
+        for proc in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in reversed(self.procs):
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()

@@ -1,4 +1,5 @@
-"""MAVSDK-Python (the `mavsdk` package, its native core inside the wheel, offline) flies the vehicle.
+"""MAVSDK-Python (the `mavsdk` package, its native core inside the wheel, offline) flies the vehicle:
+the real sitl and autopilot processes, end to end.
 
 MAVSDK listens where the vehicle's API link sends (`udpin://127.0.0.1:PORT`, as on 14540) and
 treats it as the PX4 autopilot it announces: health and arming, takeoff to MIS_TAKEOFF_ALT,
@@ -40,19 +41,18 @@ def wait_for(what: str, check: Callable[[], bool], timeout_s: float) -> None:
 
 
 @pytest.fixture
-def api_vehicle():
-    """A vehicle whose API link sends to a free port; yields (port, vehicle)."""
-    from gcs_harness import HarnessVehicle
+def api_vehicle(tmp_path):
+    """The real `python -m sitl` + `python -m autopilot` pair (no scenario: a ground-station session
+    on the ground plane, in real time), the API link sending to a free port; yields (port, vehicle)."""
+    from gcs_harness import ProcessVehicle
 
     port = free_udp_port()
-    vehicle = HarnessVehicle(speed=1.0)
-    vehicle.set_targets(api=("127.0.0.1", port))
-    vehicle.start()
+    vehicle = ProcessVehicle(tmp_path, api_port=port)
     try:
         yield port, vehicle
+        assert vehicle.alive(), vehicle.logs()
     finally:
         vehicle.close()
-    assert not vehicle.errors
 
 
 @pytest.fixture
@@ -61,8 +61,8 @@ def sdk_system(api_vehicle):
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = sdk.first_autopilot(10.0)
-        assert system is not None, "MAVSDK found no autopilot"
+        system = sdk.first_autopilot(15.0)
+        assert system is not None, f"MAVSDK found no autopilot\n{vehicle.logs()}"
         yield system, vehicle
     finally:
         sdk.destroy()
@@ -85,7 +85,6 @@ def test_mavsdk_health_arm_takeoff_goto_hold_offboard_land(sdk_system):
     param.set_param_float("MIS_TAKEOFF_ALT", 2.0)
     assert param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.0)
     assert action.get_takeoff_altitude() == pytest.approx(2.0)
-    assert vehicle.gc.modes.takeoff_alt_m == pytest.approx(2.0)
 
     action.arm()
     wait_for("armed", telemetry.armed, 3.0)
@@ -116,6 +115,8 @@ def test_mavsdk_health_arm_takeoff_goto_hold_offboard_land(sdk_system):
     wait_for("landed", lambda: not telemetry.in_air(), 30.0)
     wait_for("disarmed on touchdown", lambda: not telemetry.armed(), 10.0)
     assert telemetry.position().relative_altitude_m == pytest.approx(0.0, abs=0.05)
+    # The touchdown was physical: the sitl's ground plane stopped the vehicle.
+    assert "touchdown at t =" in vehicle.sitl_err.read_text()
 
 
 def test_mavsdk_mission_upload_and_run(sdk_system):
