@@ -97,6 +97,19 @@ class LeastNormPolytopeQp:
             return None
         return L
 
+    def _factor_or_pivot(self, idx: FloatArray) -> tuple[FloatArray | None, int]:
+        """(L, -1) as `_factor`, or (None, j) with j the first row dependent on those before it."""
+        L, info = lapack.dpotrf(self.G.take(idx, 0).take(idx, 1), lower=1, clean=1)
+        small = L.diagonal() ** 2 < self.dependence_tol
+        if info != 0:
+            # dpotrf stops at the first non-positive pivot (info is 1-based); earlier pivots are valid.
+            first = info - 1
+            earlier = np.flatnonzero(small[:first])
+            return None, int(earlier[0]) if len(earlier) else first
+        if small.any():
+            return None, int(np.flatnonzero(small)[0])
+        return L, -1
+
     def solve(self, lower: FloatArray, upper: FloatArray, warm_rows: FloatArray | None = None,
               warm_signs: FloatArray | None = None) -> ActiveSetResult:
         """The minimiser for these bounds (-inf/inf allowed), warm-started from a working set
@@ -125,9 +138,16 @@ class LeastNormPolytopeQp:
         while k:
             iterations += 1
             idx, s = idx_buf[:k], s_buf[:k]
-            factor = self._factor(idx)
+            factor, j = self._factor_or_pivot(idx)
+            if factor is None:
+                # A dependent set (a shifted set can be: the shift removes the first variable):
+                # the row whose pivot vanished leaves.
+                idx_buf[j:k - 1] = idx_buf[j + 1:k].copy()
+                s_buf[j:k - 1] = s_buf[j + 1:k].copy()
+                k -= 1
+                continue
             b = bounds.take(idx + (s < 0) * self.m)
-            if factor is None or not np.isfinite(b.sum()):
+            if not np.isfinite(b.sum()):
                 k = 0
                 break
             w, _ = lapack.dpotrs(factor, b, lower=1)  # G_WW w = b, u = sigma w

@@ -22,7 +22,7 @@ from autopilot.controller import ControlStep, StepStatus
 from autopilot.estimator import SubsystemEstimator, disturbance_input_matrix, measured_indices
 from autopilot.subsystem_mpc import SolverSettings, SubsystemMpc, SubsystemStep, design_subsystem_mpc
 from quadmpc.config import Config
-from quadmpc.linearisation import SUBSYSTEMS, SubsystemName, decompose, merge_inputs, subsystem_state
+from quadmpc.linearisation import SUBSYSTEM_SPECS, SUBSYSTEMS, SubsystemName, decompose
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import I_GAMMA, N_STATES, FloatArray, hover_trim
 
@@ -41,6 +41,9 @@ class LinearMpcController:
         Ts = config.autopilot.sample_time_s
         self.u_s = hover_trim(config.vehicle)
         self.systems = decompose(config.vehicle, Ts)
+        self._state_index = {name: np.array(self.systems[name].spec.state_indices) for name in SUBSYSTEMS}
+        self._rotor_map = np.column_stack([np.asarray(SUBSYSTEM_SPECS[name].rotor_combination, dtype=float)
+                                           for name in SUBSYSTEMS])
         weights = {"x": mpc.q_x, "y": mpc.q_y, "z": mpc.q_z, "yaw": mpc.q_yaw}
         bounds = {"x": mpc.input_x, "y": mpc.input_y, "z": mpc.input_z, "yaw": mpc.input_yaw}
         solver = SolverSettings(eps_abs=mpc.eps_abs, eps_rel=mpc.eps_rel, refine_eps=mpc.refine_eps,
@@ -103,12 +106,11 @@ class LinearMpcController:
         predicted = np.zeros((self.config.mpc.horizon + 1, N_STATES))
         iterations, solve_time = 0, 0.0
         for name in SUBSYSTEMS:
-            spec = self.systems[name].spec
-            idx = list(spec.state_indices)
-            xs = subsystem_state(x, spec)
+            idx = self._state_index[name]
+            xs = x[idx]
             d_hat = 0.0
             if name in self.estimators:
-                if np.all(np.isfinite(xs)):
+                if np.isfinite(xs).all():
                     est = self.estimators[name].update(xs, self._last_input[name])
                     xs, d_hat = est.state, est.disturbance
                 disturbances[name] = d_hat
@@ -124,7 +126,9 @@ class LinearMpcController:
             predicted[:, idx] = result.predicted_states
         self._last_input = dict(inputs)
         vehicle = self.config.vehicle
-        rotors = np.clip(merge_inputs(self.u_s, inputs), vehicle.rotor_min, vehicle.rotor_max)
+        # merge_inputs' u = u_s + sum_k t_k v_k as one product with the rotor combinations as columns.
+        v = np.array([inputs[name] for name in SUBSYSTEMS])
+        rotors = np.clip(self.u_s + self._rotor_map @ v, vehicle.rotor_min, vehicle.rotor_max)
         worst = max(statuses.values(), key=lambda s: _SEVERITY[s])
         return ControlStep(rotor_command=rotors, status=worst, iterations=iterations, solve_time_s=solve_time,
                            subsystem_inputs=dict(inputs), subsystem_status=statuses, state_estimate=estimate,

@@ -38,6 +38,7 @@ linear model predicts imperfectly, stays within tilt_max_rad.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -306,7 +307,7 @@ class SubsystemMpc:
         self._soft.setup(sp.csc_matrix(P_soft), np.concatenate([np.zeros(N), np.full(ns, float(soft_penalty))]),
                          sp.csc_matrix(A_soft), -np.full(self._soft_m, _INF), np.full(self._soft_m, _INF),
                          **self._osqp_settings())
-        self._cached_target_key: tuple[float, ...] | None = None
+        self._cached_target_key: Target | None = None
         self._target_key: tuple[float, ...] | None = None
         self._target_value: Target | None = None
         # One product gives the whole plan: [X; U] = plan_map [dx_0; c].
@@ -352,8 +353,7 @@ class SubsystemMpc:
 
         Cached: the target only changes when the reference or the disturbance estimate does.
         """
-        key = (target.input, *target.state.tolist())
-        if key == self._cached_target_key and self._cached_bounds is not None:
+        if target is self._cached_target_key and self._cached_bounds is not None:
             return self._cached_bounds
         d = self.design
         N = self.N
@@ -373,14 +373,20 @@ class SubsystemMpc:
             hi.append(lam * self._term_hi)
         self._lam = lam
         bounds = (np.concatenate(lo), np.concatenate(hi))
-        self._cached_target_key, self._cached_bounds = key, bounds
+        self._cached_target_key, self._cached_bounds = target, bounds
         return bounds
 
     def _target(self, reference: float, disturbance: float | FloatArray) -> Target:
         """The steady-state target, reused while the reference and the disturbance stay the same
-        (hover, regulation, the yaw and z parts of most paths)."""
-        key = (float(reference), *np.ravel(disturbance).tolist())
+        (hover, regulation, the yaw and y parts of the "MPC" path). Raises ValueError when either
+        is not finite."""
+        if isinstance(disturbance, float):  # numpy's float64 too
+            key: tuple[float, ...] = (float(reference), disturbance)
+        else:
+            key = (float(reference), *np.ravel(disturbance).tolist())
         if key != self._target_key:
+            if not all(map(math.isfinite, key)):
+                raise ValueError("non-finite reference or disturbance")
             self._target_key, self._target_value = key, self.target_problem.solve(reference, disturbance)
         return self._target_value
 
@@ -388,8 +394,6 @@ class SubsystemMpc:
         """The input for the measured or estimated subsystem state (n,) and the output reference
         (m or rad); `disturbance` is the estimated input disturbance d (input units). Never raises."""
         try:
-            if not (np.isfinite(reference) and np.isfinite(disturbance).all()):
-                raise ValueError("non-finite reference or disturbance")
             target = self._target(reference, disturbance)
             dx0 = np.asarray(state, dtype=float).reshape(self.n) - target.state
             if not np.isfinite(dx0).all():

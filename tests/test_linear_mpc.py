@@ -10,6 +10,7 @@ import pytest
 from autopilot.linear_mpc import make_linear_controller
 from quadmpc.closed_loop import run_closed_loop
 from quadmpc.config import load_config
+from quadmpc.linearisation import merge_inputs
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import I_ALPHA, I_BETA, I_GAMMA, I_X, I_Y, I_Z, N_STATES
 
@@ -43,6 +44,9 @@ def test_controller_signature_and_names(config):
     step = free.step(0.0, np.zeros(N_STATES), Reference(np.zeros(3), 0.0))
     assert step.rotor_command.shape == (4,)
     np.testing.assert_allclose(step.rotor_command, lmpc.u_s, atol=1e-9)
+    moving = lmpc.step(0.0, np.full(N_STATES, 0.01), Reference(np.array([1.0, -1.0, 0.5]), 0.3))
+    np.testing.assert_allclose(moving.rotor_command, np.clip(merge_inputs(lmpc.u_s, moving.subsystem_inputs),
+                                                             config.vehicle.rotor_min, config.vehicle.rotor_max))
     assert step.predicted_states.shape == (config.mpc.horizon + 1, N_STATES)
     assert "z" in step.disturbance_estimate
 

@@ -112,6 +112,7 @@ def test_dual_active_set_is_the_least_norm_point_of_random_polytopes(seed):
     rng = np.random.default_rng(seed)
     n, m = 12, 30
     A = rng.normal(size=(m, n))
+    A[2] = A[0] - 0.5 * A[1]  # dependent rows, so warm sets can be dependent
     centre = A @ rng.normal(size=n)  # a point inside, so the polytope is not empty
     lower, upper = centre - rng.uniform(0.1, 1.0, m), centre + rng.uniform(0.1, 1.0, m)
     lower[rng.random(m) < 0.3] = -np.inf
@@ -122,7 +123,7 @@ def test_dual_active_set_is_the_least_norm_point_of_random_polytopes(seed):
     # KKT: x = sum_j u_j sigma_j a_j with u >= 0, the working rows at their bounds.
     np.testing.assert_allclose(got.x, A[got.active_rows].T @ (got.active_signs * got.multipliers), atol=1e-9)
     assert np.all(got.multipliers >= -1e-12)
-    # Warm-started from its own answer, from a superset and from a useless set: the same point.
+    # Warm-started from its own answer, from a dependent set and from a useless set: the same point.
     for rows, signs in [(got.active_rows, got.active_signs),
                         (np.arange(min(m, n)), np.ones(min(m, n))),
                         (np.array([0, 0, m + 5]), np.array([1.0, 1.0, -1.0]))]:
