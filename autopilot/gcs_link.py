@@ -23,6 +23,7 @@ Every command addressed to this vehicle's autopilot is answered with one COMMAND
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import select
 import sys
@@ -94,6 +95,7 @@ MISSION_STATES: Final = {"none": m.MISSION_STATE_NO_MISSION, "not_started": m.MI
                          "complete": m.MISSION_STATE_COMPLETE}
 MIN_INTERVAL_S: Final = 0.01
 """No message faster than 100 Hz, whatever a ground station asks."""
+MAX_PEERS: Final = 8
 PEER_TIMEOUT_S: Final = 10.0
 """A peer that spoke within this long also gets telemetry (besides the link's configured target)."""
 POSITION_TYPE_MASK_IGNORE: Final = (m.POSITION_TARGET_TYPEMASK_X_IGNORE | m.POSITION_TARGET_TYPEMASK_Y_IGNORE
@@ -286,6 +288,13 @@ class _Link:
         out += [a for a, seen in self.peers.items() if now - seen < PEER_TIMEOUT_S and a != self.target]
         return out
 
+    def note_peer(self, address: Address, now: float) -> None:
+        """A peer spoke; forget silent ones, and keep at most MAX_PEERS (the most recent)."""
+        self.peers[address] = now
+        if len(self.peers) > MAX_PEERS:
+            for stale in sorted(self.peers, key=self.peers.__getitem__)[:len(self.peers) - MAX_PEERS]:
+                del self.peers[stale]
+
 
 class GroundControl:
     """The ground-control side of one vehicle: modes, parameters, missions, failsafes, two links, one thread."""
@@ -354,6 +363,16 @@ class GroundControl:
         return FlightIntent(armed, reference, mode.name.lower(), controller, name)
 
     # -------------------------------------------------------------------- thread
+    def all_counters(self) -> dict[str, int]:
+        """The links' transport counters (gcs_*, api_*: bad_signature counts refused signing) and the
+        ground-control counters."""
+        merged = {f"{link.name}_{k}": v for link in self.links for k, v in link.endpoint.counters.as_dict().items()}
+        merged.update({f"gcs_{k}": v for k, v in dataclasses.asdict(self.counters).items()})
+        merged["gcs_mission_refusals"] = self.missions.refused
+        merged["gcs_link_losses"] = self.failsafes.gcs.losses
+        merged["sim_link_losses"] = self.failsafes.sim.losses
+        return merged
+
     @property
     def addresses(self) -> dict[str, Address]:
         return {link.name: link.endpoint.address for link in self.links}
@@ -415,7 +434,6 @@ class GroundControl:
         return int((now - self._started) * 1000.0) & 0xFFFFFFFF
 
     def _heartbeat(self) -> Any:
-        snap = self.snapshot
         critical = self.modes.failsafe_active or self.failsafes.sim.lost
         return heartbeat_message(self.modes.armed, self.modes.mode, critical)
 
@@ -426,7 +444,7 @@ class GroundControl:
         if msg_id == m.MAVLINK_MSG_ID_HOME_POSITION:
             return home_position_message(self.home, int(now * 1e6))
         if msg_id == m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            return extended_sys_state_message(self.modes.landed_state if snap is not None else LandedState.UNDEFINED)
+            return extended_sys_state_message(snap.landed if snap is not None else LandedState.UNDEFINED)
         if msg_id == m.MAVLINK_MSG_ID_MISSION_CURRENT:
             with self.lock:
                 seq, total = self.modes.current_mission_seq, len(self.missions.items)
@@ -522,7 +540,7 @@ class GroundControl:
             return
         if message.get_srcSystem() == self.system_id and message.get_srcComponent() == AUTOPILOT_COMPONENT_ID:
             return  # our own echo (a loop in a router)
-        link.peers[sender] = now
+        link.note_peer(sender, now)
         target_system = getattr(message, "target_system", None)
         target_component = getattr(message, "target_component", None)
         if target_system not in (None, 0, self.system_id):
@@ -641,6 +659,8 @@ class GroundControl:
         else:
             x, y, z = float(msg.param5), float(msg.param6), float(msg.param7)
             frame = -1
+        if any(math.isinf(v) for v in (*p, z)) or (not is_int and any(math.isinf(v) for v in (x, y))):
+            return Outcome("denied", f"Command {command} denied: infinite parameter")
         if command == m.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return Outcome("denied", "Arm/disarm: param1 must be 0 or 1")
@@ -668,26 +688,24 @@ class GroundControl:
             with self.lock:
                 return self.modes.hold()
         if command == m.MAV_CMD_DO_SET_MODE:
-            if not all(math.isfinite(v) for v in p[:3]):
-                return Outcome("denied", "Mode change denied: parameters must be finite")
+            if not all(math.isfinite(v) and 0 <= v <= 255 and v == int(v) for v in p[:3]):
+                return Outcome("denied", "Mode change denied: modes must be integers 0..255")
             custom = ((int(p[1]) & 0xFF) << 16) | ((int(p[2]) & 0xFF) << 24)
             with self.lock:
                 return self._set_mode_from(int(p[0]), custom)
         if command == m.MAV_CMD_DO_REPOSITION:
             return self._reposition(p, x, y, z, frame, is_int)
         if command == m.MAV_CMD_MISSION_START:
-            first = None
-            if math.isfinite(p[0]) and p[0] > 0:
-                first = int(p[0])
-            elif not (math.isfinite(p[0]) or math.isnan(p[0])):
-                return Outcome("denied", "Mission start denied: bad first item")
+            if not (math.isfinite(p[0]) and 0 <= p[0] <= 65535 and p[0] == int(p[0])):
+                return Outcome("denied", "Mission start denied: first item must be an integer 0..65535")
+            first = int(p[0]) if p[0] > 0 else None
             with self.lock:
                 outcome = self.modes.start_mission(first)
                 if outcome.accepted:
                     self.counters.mode_changes += 1
                 return outcome
         if command == m.MAV_CMD_DO_SET_MISSION_CURRENT:
-            if not (math.isfinite(p[0]) and p[0] >= 0):
+            if not (math.isfinite(p[0]) and 0 <= p[0] <= 65535 and p[0] == int(p[0])):
                 return Outcome("denied", "Set current denied: bad item")
             with self.lock:
                 return self.modes.set_current_mission_item(int(p[0]))

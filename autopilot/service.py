@@ -393,6 +393,8 @@ class AutopilotService:
         merged = {f"link_{k}": v for k, v in self.link.counters.as_dict().items()}
         merged.update(dataclasses.asdict(self.counters))
         merged["controller_resets"] = self.core.resets
+        if self.ground_control is not None:
+            merged.update(self.ground_control.all_counters())
         return merged
 
     def close(self) -> None:

@@ -26,7 +26,7 @@ HOME = HomePosition(46.5191, 6.5668, 400.0)
 def session(request):
     settings = getattr(request, "param", None) or GcsSettings()
     port = free_udp_port()
-    vehicle = HarnessVehicle(settings=settings, speed=2.0)
+    vehicle = HarnessVehicle(settings=settings, speed=3.0)
     vehicle.set_targets(gcs=("127.0.0.1", port))
     vehicle.start()
     client = GcsClient(port)
@@ -231,16 +231,20 @@ def test_offboard_setpoint_reached_and_hold_when_stream_stops(session):
     mask = 2552  # MAVSDK's position + yaw type mask
     target_ned = (1.0, -1.0, -2.5)
 
-    def send_setpoints(seconds: float) -> None:
+    def send_setpoints(seconds: float, until=None) -> None:
         end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        while time.monotonic() < end and not (until and until()):
             client.mav.set_position_target_local_ned_send(0, 1, 1, m.MAV_FRAME_LOCAL_NED, mask, *target_ned,
                                                           0, 0, 0, 0, 0, 0, math.pi / 2, 0)
             time.sleep(0.05)
 
+    def at_target() -> bool:
+        east, north, up = vehicle.plant.state[9:12]
+        return bool(np.allclose((north, east, -up), target_ned, atol=0.1))
+
     send_setpoints(0.3)
     assert client.command(176, 1, 6, 0).result == m.MAV_RESULT_ACCEPTED
-    send_setpoints(8.0)
+    send_setpoints(15.0, until=at_target)
     assert vehicle.gc.modes.mode == FlightMode.OFFBOARD
     client.drain()
     local = client.wait("LOCAL_POSITION_NED")
@@ -256,3 +260,44 @@ def test_heartbeat_builder_status_follows_arming_and_failsafe():
     assert armed.system_status == m.MAV_STATE_ACTIVE
     assert armed.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED and armed.base_mode & m.MAV_MODE_FLAG_AUTO_ENABLED
     assert heartbeat_message(True, FlightMode.LAND, True).system_status == m.MAV_STATE_CRITICAL
+
+
+def test_abuse_never_crashes_or_changes_state(session):
+    """Garbage datagrams, truncated frames, and every command and message this vehicle handles with
+    NaN, infinite and out-of-range fields: each refused or ignored, the link still answering."""
+    vehicle, client = session
+    rng = np.random.default_rng(8)
+    address = vehicle.gcs_address
+    sock = client.conn.port
+    for _ in range(200):
+        sock.sendto(rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes(), address)
+    frame = client.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(client.mav)
+    sock.sendto(frame[:-3], address)  # truncated
+    bad = [math.nan, math.inf, -math.inf, 1e30, -1e30]
+    for command in (400, 22, 21, 20, 17, 176, 192, 300, 224, 512, 520, 410, 511, 31000):
+        for value in bad:
+            client.mav.command_long_send(1, 1, command, 0, *([value] * 7))
+            client.mav.command_int_send(1, 1, m.MAV_FRAME_GLOBAL, command, 0, 0, value, value, value, value,
+                                        2**31 - 1, -2**31, value)
+    for value in bad:
+        client.mav.set_position_target_local_ned_send(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 2552, value, value, value,
+                                                      0, 0, 0, 0, 0, 0, value, 0)
+        client.mav.param_set_send(1, 1, b"MPC_HORIZON", value, m.MAV_PARAM_TYPE_REAL32)
+        client.mav.set_mode_send(1, 255, 0xFFFFFFFF)
+    client.mav.param_request_read_send(1, 1, b"NO_SUCH_PARAM", -1)
+    client.mav.param_request_read_send(1, 1, b"", 30000)
+    client.mav.mission_count_send(1, 1, 65535)
+    client.mav.mission_request_int_send(1, 1, 65535)
+    client.mav.request_data_stream_send(1, 1, 255, 65535, 1)
+    client.mav.ping_send(0, 0, 0, 0)
+    time.sleep(1.0)
+    counters = vehicle.gc.links[0].endpoint.counters
+    assert counters.garbage + counters.truncated + counters.bad_crc + counters.unknown_message > 0
+    assert vehicle.gc.counters.handler_errors == 0
+    assert not vehicle.gc.modes.armed and vehicle.gc.modes.mode == FlightMode.HOLD
+    assert vehicle.gc.params.value("MPC_HORIZON") == 40.0
+    assert len(vehicle.gc.missions.items) == 17  # the preloaded "MPC" path is untouched
+    # Still a working vehicle.
+    client.drain()
+    assert client.command(400, 1).result == m.MAV_RESULT_ACCEPTED
+    assert client.command(400, 0).result == m.MAV_RESULT_ACCEPTED

@@ -70,7 +70,7 @@ def test_mavproxy_params_arm_takeoff(tmp_path):
     from autopilot.parameters import PARAMETERS
 
     port = free_udp_port()
-    vehicle = HarnessVehicle(speed=1.0)
+    vehicle = HarnessVehicle(speed=2.0)
     vehicle.set_targets(gcs=("127.0.0.1", port))
     vehicle.start()
     mavproxy = MavproxyProcess(port, tmp_path)

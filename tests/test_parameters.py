@@ -90,7 +90,7 @@ def test_rebuilder_builds_off_thread_and_reports_failures():
         bad = rebuilder.submit("lmpc", Config().replace("mpc", horizon=13))
         results = []
         deadline = time.monotonic() + 10
-        while len(results) < 2 and time.monotonic() < deadline:
+        while not any(r.ticket == bad for r in results) and time.monotonic() < deadline:
             results += rebuilder.take()
             time.sleep(0.01)
         by_ticket = {r.ticket: r for r in results}
@@ -107,7 +107,7 @@ def test_parameter_protocol_on_the_wire_and_safe_point_swap():
     from gcs_harness import GcsClient, HarnessVehicle
 
     port = free_udp_port()
-    vehicle = HarnessVehicle(speed=2.0)
+    vehicle = HarnessVehicle(speed=3.0)
     vehicle.set_targets(gcs=("127.0.0.1", port))
     vehicle.start()
     client = GcsClient(port)

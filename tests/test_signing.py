@@ -57,7 +57,7 @@ def test_signed_client_commands_unsigned_and_wrong_key_refused():
 
     key = SigningKey(KEY, "test")
     port_signed, port_api = free_udp_port(), free_udp_port()
-    vehicle = HarnessVehicle(speed=2.0, signing_key=key)
+    vehicle = HarnessVehicle(speed=3.0, signing_key=key)
     vehicle.set_targets(gcs=("127.0.0.1", port_signed))
     vehicle.start()
     signed = GcsClient(port_signed, signing_key=KEY)
