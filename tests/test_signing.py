@@ -119,3 +119,26 @@ def test_signing_key_from_settings_env_is_not_logged(monkeypatch, capsys):
         gc.close()
     out = capsys.readouterr()
     assert KEY.hex() not in err.getvalue() + out.out + out.err
+
+
+@pytest.mark.slow
+def test_signing_end_to_end_with_the_real_processes(tmp_path):
+    """`python -m autopilot --signing-key-file`: the key is used, only its fingerprint is printed."""
+    from gcs_harness import GcsClient, ProcessVehicle
+
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(KEY.hex())
+    port = free_udp_port()
+    vehicle = ProcessVehicle(tmp_path, gcs_port=port, autopilot_args=("--signing-key-file", str(key_file)))
+    signed = GcsClient(port, signing_key=KEY)
+    try:
+        assert signed.wait("HEARTBEAT", 15.0) is not None, vehicle.logs()
+        assert signed.command(400, 1).result == m.MAV_RESULT_ACCEPTED
+        assert signed.wait("HEARTBEAT", 3.0, lambda h: h.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+        assert signed.command(400, 0).result == m.MAV_RESULT_ACCEPTED
+    finally:
+        signed.close()
+        vehicle.close()
+    logs = vehicle.logs()
+    assert SigningKey(KEY, "x").fingerprint in logs and KEY.hex() not in logs
+    assert "signing on" in logs
