@@ -235,7 +235,7 @@ class SubsystemMpc:
     """
 
     def __init__(self, design: SubsystemMpcDesign, solver: SolverSettings = SolverSettings(),
-                 soft_penalty: float = 1e5, disturbance_input: FloatArray | None = None) -> None:
+                 soft_penalty: float = 1e6, disturbance_input: FloatArray | None = None) -> None:
         self.design = design
         self.solver = solver
         sysm = design.system

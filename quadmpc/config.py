@@ -85,8 +85,10 @@ class MpcSettings:
     input_y: tuple[float, float] = (-0.3, 0.3)
     input_z: tuple[float, float] = (-0.2, 0.3)
     input_yaw: tuple[float, float] = (-0.2, 0.2)
-    soft_penalty: float = 1e5
-    """Exact-penalty weight on state-constraint slack in the soft fallback QP."""
+    soft_penalty: float = 1e6
+    """Exact-penalty weight on state-constraint slack in the soft fallback QP. It must exceed the
+    tilt rows' multipliers to keep them: from 10 m off (an infeasible start) 1e5 did not (the plan
+    tilted to 0.0545 rad), 1e6 and 1e7 keep the planned bound."""
     terminal_set: bool = True
     """Constrain the last predicted state to the (scaled) maximal invariant set of the LQR loop."""
     eps_abs: float = 1e-4

@@ -108,6 +108,8 @@ def test_infeasible_start_falls_back_and_comes_back(config):
     assert record.status[0] != "optimal"
     assert abs(record.state[-1, I_X]) < 0.05
     assert record.status[-1] == "optimal"
+    # The soft QP's exact penalty keeps the tilt rows while they can be kept (from rest they can).
+    assert np.max(np.abs(record.state[:, [I_ALPHA, I_BETA]])) <= 0.035 + TILT_TOLERANCE
 
 
 @pytest.mark.slow

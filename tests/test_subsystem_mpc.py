@@ -258,6 +258,7 @@ def test_infeasible_start_falls_back_and_recovers():
     assert statuses[-1] == "optimal"
     assert abs(xs[-1, 3]) < 0.02
     assert np.all(np.abs(us) <= 0.3 + 1e-9)
+    assert np.max(np.abs(xs[:, 1])) <= TILT + 1e-6  # the exact penalty keeps the tilt rows
 
 
 def test_bad_input_never_raises():
