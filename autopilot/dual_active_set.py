@@ -21,11 +21,14 @@ the Cholesky factor of the working block G_WW, which is extended by one row when
 added and refactorised when one is dropped. The factor does not depend on which side of a row
 is active, so the sides only enter the signs of the multipliers, u = sigma * G_WW^-1 b_W.
 
-Warm start: the previous working set (in an MPC, shifted by one step). Its equality-constrained
-minimiser is computed; working constraints with negative multipliers are dropped until the rest
-are >= 0, which gives a valid dual-feasible start; the dual iteration then finishes the job. In
-a closed loop the shifted set is usually already optimal and the solve is one Cholesky
-factorisation.
+Warm start: the previous working set (in an MPC, shifted by one step). Rows dependent on the
+ones before them are dropped (a shifted set can be dependent: the shift removes the first
+variable), its equality-constrained minimiser is computed, and rows with negative multipliers
+are dropped (the most negative first) until the rest are >= 0: a valid dual-feasible start,
+from which the dual iteration finishes the job. In a closed loop the shifted set is usually
+already optimal and the solve is one Cholesky factorisation. The most-violated choice of the
+constraint to add beat "earliest in the horizon first" on the "MPC" path replay (276 against 486
+working-set changes on the x subsystem).
 """
 
 from __future__ import annotations
@@ -46,7 +49,8 @@ class ActiveSetResult:
     """The outcome of one solve."""
 
     x: FloatArray
-    """(n,) the minimiser c (zeros when not solved)."""
+    """(n,) the minimiser c; zeros when infeasible; the last working set's point for max_iter
+    and inaccurate (not to be used)."""
     status: ActiveSetStatus
     """solved: optimal to `tolerance`; infeasible: the constraints have no common point;
     max_iter: the iteration cap was reached; inaccurate: the final check failed (numerics)."""
@@ -57,7 +61,8 @@ class ActiveSetResult:
     active_signs: FloatArray
     """(k,) +1 where the row is held at its lower bound, -1 at its upper bound."""
     multipliers: FloatArray
-    """(k,) multipliers of the working rows for the Hessian I (>= 0)."""
+    """(k,) multipliers of the working rows for the Hessian I, in the caller's row units (>= 0):
+    x = A[active_rows]' (active_signs * multipliers)."""
     max_violation: float
     """Largest bound violation of A c as a distance: in row units divided by the row's norm
     (<= tolerance when solved)."""

@@ -24,8 +24,9 @@ How it is solved, and why it is fast:
 - Otherwise the dual active-set method of autopilot/dual_active_set.py solves it, warm-started
   from the previous working set shifted by one step (usually already optimal: one Cholesky
   factorisation of at most N x N), exactly on its active set. If it does not converge in
-  `active_set_max_iter` working-set changes, OSQP (set up once, polished) solves the same QP and
-  the step's `solver` says "osqp-fallback". `qp_solver="osqp"` uses OSQP every time.
+  `active_set_max_iter` working-set changes (or its final check fails), OSQP (set up once,
+  polished) solves the same QP and the step's `solver` says "osqp-fallback"; if it proves the QP
+  infeasible, the soft QP follows directly. `qp_solver="osqp"` uses OSQP every time.
 - Fallback chain, never raising: nominal QP -> soft QP (OSQP; no terminal set, the state
   constraints relaxed by one slack per row with an exact L1 penalty) -> saturated LQR. The step
   says which law and which solver were used.
@@ -68,7 +69,8 @@ class SolverSettings:
     from the previous working set shifted by one step, exact on its active set (OSQP runs only if
     it does not converge); osqp: OSQP for the nominal QP every time."""
     active_set_tolerance: float = 1e-9
-    """Bound violation (constraint row units) the active-set solution may have."""
+    """Bound violation the active-set solution may have, as a distance in c (a row's violation
+    divided by the row's norm)."""
     active_set_max_iter: int = 400
     """Working-set changes per solve before the active-set method gives up and OSQP runs."""
 
@@ -104,7 +106,7 @@ class SubsystemStep:
     """The solvers' own time summed over the QPs solved this step: the active-set call timed
     around itself, OSQP's solve + polish by its own clock."""
     explicit: bool
-    """True when the unconstrained optimum was feasible and used without calling OSQP."""
+    """True when the unconstrained optimum was feasible and used without running a solver."""
     target: Target
     predicted_states: FloatArray
     """(N + 1, n) predicted subsystem states (absolute, deviation-from-hover coordinates)."""
