@@ -53,7 +53,7 @@ from quadmpc.frames import (
 )
 from quadmpc.mavlink_transport import AUTOPILOT_COMPONENT_ID, Address, UdpMavlinkEndpoint, mavlink2
 from quadmpc.scenarios import Reference
-from quadmpc.vehicle import I_GAMMA, N_STATES, OMEGA, POS, THETA, VEL, FloatArray
+from quadmpc.vehicle import N_STATES, OMEGA, POS, THETA, VEL, FloatArray
 
 m = mavlink2
 
