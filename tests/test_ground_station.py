@@ -383,3 +383,181 @@ def test_topics_cover_the_architecture_key_space():
     for service, topic in [("sitl", "truth"), ("autopilot", "control"), ("autopilot", "estimate"),
                            ("autopilot", "prediction"), ("autopilot", "status"), ("autopilot", "reference")]:
         assert (service, topic) in TOPICS
+
+
+# ---------------------------------------------------------------- with `quadmpc fly` (the real services)
+
+def fly_available() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("quadmpc.fly", "sitl.service", "autopilot.service"))
+
+
+needs_fly = pytest.mark.skipif(not fly_available(), reason="quadmpc fly and the services are not built yet")
+
+
+def fly(tmp_path: Path, name: str, *args: str) -> dict:
+    work = tmp_path / name
+    done = subprocess.run([sys.executable, "-m", "quadmpc.cli", "fly", "--work-dir", str(work), "--quiet", "--json",
+                           *args], env=ENV, capture_output=True, text=True, timeout=300, cwd=str(ROOT))
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def stream_completeness(log: Path) -> list[tuple[str, int, int]]:
+    """(table, rows, max seq + 1) per publisher stream: equal when nothing was lost, tail included."""
+    conn = sqlite3.connect(log)
+    try:
+        return [(t.table, n, top + 1) for t in TOPIC_LIST for n, top in
+                conn.execute(f"SELECT COUNT(*), MAX(seq) FROM {t.table} GROUP BY vehicle, publisher")]
+    finally:
+        conn.close()
+
+
+def payload_rows(log: Path) -> dict[str, list[tuple]]:
+    conn = sqlite3.connect(log)
+    try:
+        return {t.table: conn.execute(f"SELECT {', '.join(['vehicle', 'publisher', 'seq'] + [n for n, _ in t.columns()])} "
+                                      f"FROM {t.table} ORDER BY vehicle, publisher, seq").fetchall() for t in TOPIC_LIST}
+    finally:
+        conn.close()
+
+
+@needs_fly
+@pytest.mark.slow
+def test_fly_logs_the_whole_flight_and_a_router_client_logs_the_same(tmp_path):
+    """One flight, two ground stations: fly's own (peer to peer) and one in client mode behind a router."""
+    router_endpoint = free_endpoint()
+    router = Process([sys.executable, str(TESTS / "zenoh_router.py"), router_endpoint], ready="router ready")
+    router.wait_ready()
+    client_log = tmp_path / "client.db"
+    client = ground_station(client_log, "--zenoh-mode", "client", "--zenoh-connect", router_endpoint, "--json")
+    try:
+        log = tmp_path / "flight.db"
+        flown = fly(tmp_path, "fly", "--scenario", "step", "--duration", "6", "--log", str(log),
+                    "--zenoh-connect", router_endpoint)
+        client.signal(signal.SIGTERM)
+        assert client.wait() == 0, client.text
+    finally:
+        router.signal(signal.SIGTERM)
+        router.wait()
+
+    completeness = stream_completeness(log)
+    assert completeness and all(rows == top for _, rows, top in completeness), completeness
+    health = telemetry_health(log)
+    assert health["gaps"] == 0 and health["malformed"] == 0
+    assert health["rows"]["autopilot_control"] == flown["steps"]
+    report = json.loads(subprocess.run([sys.executable, "-m", "quadmpc.cli", "report", str(log), "--json"], env=ENV,
+                                       capture_output=True, text=True, check=True).stdout)
+    shared = {k: v for k, v in flown.items() if k in report}
+    assert set(shared) >= {"rms_error_m", "final_error_m", "solve_ms", "fallbacks", "max_abs_roll_rad", "min_rotor"}
+    assert_same_metrics(report, shared)
+
+    assert payload_rows(client_log) == payload_rows(log)  # through the router: the same samples, bit for bit
+
+
+def slow_subscriber(endpoint: str) -> Process:
+    """A subscriber that takes 50 ms per sample (it cannot keep up), counting what it got by seq."""
+    script = (
+        "import json, os, signal, sys, threading, time, zenoh\n"
+        "from quadmpc.config import ZenohSettings\n"
+        "from quadmpc.telemetry import decode_sample, zenoh_config\n"
+        "stop = threading.Event(); signal.signal(signal.SIGTERM, lambda *a: stop.set())\n"
+        "got = {}\n"
+        "def slow(sample):\n"
+        "    s = decode_sample(str(sample.key_expr), sample.payload.to_bytes())\n"
+        "    got.setdefault((s.topic.table, s.publisher_id), []).append(s.seq)\n"
+        "    time.sleep(0.05)\n"
+        f"with zenoh.open(zenoh_config(ZenohSettings(listen=({endpoint!r},)))) as session:\n"
+        "    session.declare_subscriber('quadmpc/**', slow)\n"
+        "    print('slow subscriber ready', file=sys.stderr, flush=True)\n"
+        "    stop.wait()\n"
+        "    print(json.dumps({'received': sum(len(v) for v in got.values())}), flush=True)\n"
+        # closing would first run the callback on the 256 samples queued behind it (13 s)
+        "    os._exit(0)\n"
+    )
+    process = Process([sys.executable, "-c", script], ready="slow subscriber ready")
+    process.wait_ready()
+    return process
+
+
+def deadline_misses(log: Path) -> int:
+    conn = sqlite3.connect(log)
+    try:
+        return conn.execute("SELECT COALESCE(SUM(deadline_missed), 0) FROM autopilot_control").fetchone()[0]
+    finally:
+        conn.close()
+
+
+@needs_fly
+@pytest.mark.slow
+def test_slow_subscriber_does_not_slow_the_control_loop(tmp_path):
+    common = ["--scenario", "step", "--duration", "6", "--clock", "realtime", "--speed", "3"]
+    baseline_log = tmp_path / "baseline.db"
+    baseline = fly(tmp_path, "baseline", *common, "--log", str(baseline_log))
+    endpoint = free_endpoint()
+    slow = slow_subscriber(endpoint)
+    log = tmp_path / "slow.db"
+    try:
+        flown = fly(tmp_path, "slow", *common, "--log", str(log), "--zenoh-connect", endpoint)
+    finally:
+        slow.signal(signal.SIGTERM)
+        assert slow.wait() == 0, slow.text
+    seen_by_slow = json.loads(slow.stdout.strip().splitlines()[-1])["received"]
+    logged = sum(rows for _, rows, _ in stream_completeness(log))
+    # The slow subscriber fell behind; the healthy ground station lost nothing; the autopilot's
+    # publisher never waited on it (no sample dropped on its side, every step published). The
+    # deadline statistics are printed, not asserted (no timing asserts: this machine is shared);
+    # bench/bench_ingest.py measures the publishing cost per step.
+    assert seen_by_slow < logged
+    assert all(rows == top for _, rows, top in stream_completeness(log))
+    print(f"deadline misses: {deadline_misses(baseline_log)} of {baseline['steps']} steps without the slow "
+          f"subscriber, {deadline_misses(log)} of {flown['steps']} with it")
+    conn = sqlite3.connect(log)
+    drops = conn.execute("SELECT telemetry_drops FROM autopilot_status ORDER BY id DESC LIMIT 1").fetchone()[0]
+    conn.close()
+    assert drops == 0  # nothing was dropped on the autopilot's side: its sender never blocked it
+
+
+@needs_fly
+@pytest.mark.slow
+def test_fly_ground_station_killed_and_restarted_mid_flight(tmp_path):
+    endpoint = free_endpoint()
+    log = tmp_path / "restart.db"
+    first = ground_station(log, "--zenoh-listen", endpoint)
+    flight_proc = Process([sys.executable, "-m", "quadmpc.cli", "fly", "--work-dir", str(tmp_path / "fly"), "--quiet",
+                           "--json", "--scenario", "hover", "--duration", "10", "--clock", "realtime", "--speed", "2",
+                           "--no-ground-station", "--zenoh-connect", endpoint])
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # until the autopilot's first steps are in the log
+        time.sleep(0.2)
+        try:
+            conn = sqlite3.connect(log)
+            steps = conn.execute("SELECT COUNT(*) FROM autopilot_control").fetchone()[0]
+            conn.close()
+        except sqlite3.OperationalError:
+            steps = 0
+        if steps >= 3:
+            break
+    first.proc.kill()
+    first.wait()
+    before = payload_rows(log)
+    time.sleep(0.5)
+    second = ground_station(log, "--zenoh-listen", endpoint, "--until-services-leave")
+    assert flight_proc.wait(120) == 0, flight_proc.text
+    assert second.wait(30) == 0, second.text
+
+    after = payload_rows(log)
+    for table, rows in before.items():
+        assert after[table][:len(rows)] == rows  # everything before the kill intact
+    assert len(after["autopilot_control"]) > len(before["autopilot_control"])  # new data appended
+    health = telemetry_health(log)
+    assert set(health["gaps_by_cause"]) == {"logger down"}
+    assert [r["stopped_unix_s"] is None for r in health["logger_runs"]] == [True, False]
+    # rows plus the reported gap account for every sample of every stream
+    for table, rows, top in stream_completeness(log):
+        missing = sum(g["missing"] for g in health["gap_list"] if f"{g['service']}_{g['topic']}" == table)
+        assert rows + missing == top, table
+    report = json.loads(subprocess.run([sys.executable, "-m", "quadmpc.cli", "report", str(log), "--json"], env=ENV,
+                                       capture_output=True, text=True, check=True).stdout)
+    assert report["telemetry"]["gaps"] >= 1 and report["telemetry"]["logger_killed"] == 1
