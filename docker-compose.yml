@@ -27,7 +27,10 @@ services:
   zenoh:
     # The router, pinned to the version of the Python library (eclipse-zenoh 1.10.2).
     image: eclipse/zenoh:1.10.2
-    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
+    # the same transmit queue as the services' own sessions (quadmpc.telemetry.zenoh_config)
+    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447",
+              "--cfg", "transport/link/tx/queue/size/data:16",
+              "--cfg", "transport/link/tx/queue/congestion_control/drop/wait_before_drop:50000"]
     ports:
       - "127.0.0.1:7447:7447/tcp"  # an outside subscriber on the host can join through the router
 
