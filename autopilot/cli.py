@@ -11,6 +11,7 @@ from quadmpc.cli import add_flight_options, add_zenoh_options, config_from_args
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     # No scenario by default: without --scenario the autopilot waits disarmed for a ground station.
     add_flight_options(parser, scenario_default=None)
+    parser.set_defaults(clock=None)  # as the sitl: real time for a ground-station session, else lockstep
     add_zenoh_options(parser)
     parser.add_argument("--sim-host", metavar="ADDR", help="simulator address (default 127.0.0.1)")
     parser.add_argument("--sim-port", type=int, metavar="PORT", help="simulator UDP port (default 4560)")
@@ -70,6 +71,8 @@ def gcs_options_from_args(args: argparse.Namespace, config):  # noqa: ANN001, AN
 def run(args: argparse.Namespace) -> int:
     from autopilot.service import AutopilotOptions, run_autopilot
 
+    if args.clock is None:
+        args.clock = "realtime" if args.scenario is None else "lockstep"
     config = config_from_args(args)
     try:
         gcs, gcs_settings = gcs_options_from_args(args, config)

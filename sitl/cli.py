@@ -11,6 +11,9 @@ from quadmpc.cli import add_flight_options, add_zenoh_options, config_from_args
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     # No scenario by default: a ground-station session on the ground plane, as the autopilot waits for one.
     add_flight_options(parser, scenario_default=None)
+    # A ground-station session runs in real time unless told otherwise (a ground station's timeouts
+    # are wall time); a scenario keeps the lockstep default.
+    parser.set_defaults(clock=None)
     add_zenoh_options(parser)
     parser.add_argument("--sim-host", metavar="ADDR", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--sim-port", type=int, metavar="PORT",
@@ -23,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from sitl.service import SitlOptions, run_sitl
 
+    if args.clock is None:
+        args.clock = "realtime" if args.scenario is None else "lockstep"
     config = config_from_args(args)
     if args.speed <= 0:
         print("quadmpc sitl: --speed must be > 0", file=sys.stderr)

@@ -186,19 +186,21 @@ class ProcessVehicle:
         self.autopilot_err = self.tmp / "autopilot.err"
         environment = dict(os.environ, **(env or {}))
         self.procs: list[subprocess.Popen] = []
+        # No --scenario and no --clock: a ground-station session, in real time by default.
         sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--sim-port", "0", "--no-telemetry",
-                                 "--clock", "realtime", "--speed", str(speed)],
+                                 "--speed", str(speed)],
                                 cwd=root, stdout=subprocess.PIPE, stderr=open(self.sitl_err, "w"), text=True,
                                 env=environment)
         self.procs.append(sitl)
         line = sitl.stdout.readline()
+        self.sitl_banner = line
         match = re.search(r"listening on udp:127\.0\.0\.1:(\d+)", line)
         if not match:
             self.close()
             raise RuntimeError(f"sitl did not start: {line!r} {self.sitl_err.read_text()}")
         self.sim_port = int(match.group(1))
         autopilot = subprocess.Popen([sys.executable, "-m", "autopilot", "--sim-port", str(self.sim_port),
-                                      "--no-telemetry", "--clock", "realtime", "--gcs-port", str(gcs_port),
+                                      "--no-telemetry", "--gcs-port", str(gcs_port),
                                       "--api-port", str(api_port), *autopilot_args],
                                      cwd=root, stdout=subprocess.DEVNULL, stderr=open(self.autopilot_err, "w"),
                                      text=True, env=environment)

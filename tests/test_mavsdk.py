@@ -49,6 +49,7 @@ def api_vehicle(tmp_path):
     port = free_udp_port()
     vehicle = ProcessVehicle(tmp_path, api_port=port)
     try:
+        assert "realtime" in vehicle.sitl_banner and "ground plane" in vehicle.sitl_banner
         yield port, vehicle
         assert vehicle.alive(), vehicle.logs()
     finally:
