@@ -27,7 +27,6 @@ import select
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -331,7 +330,11 @@ def run(args: argparse.Namespace) -> int:
     if args.speed <= 0:
         print("quadmpc fly: --speed must be > 0", file=sys.stderr)
         return 2
-    work_dir = Path(args.work_dir or args.out or tempfile.mkdtemp(prefix="quadmpc-fly-"))
+    # By default a flight leaves its log, figures and part logs where the user will look:
+    # flights/<scenario>-<controller>-<time>/ in the current folder.
+    default_dir = Path("flights") / f"{args.scenario}-{config.autopilot.controller}-{time.strftime('%Y%m%d-%H%M%S')}"
+    work_dir = Path(args.work_dir or args.out or default_dir)
+    figures_dir = args.out or str(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     launcher = Launcher(work_dir)
     stop: dict[str, int | None] = {"signum": None}
@@ -364,12 +367,11 @@ def run(args: argparse.Namespace) -> int:
     summary = flight_summary(record, config.mpc.tilt_max_rad)
     summary["link"] = {k: int(v) for k, v in record.extra.items() if v}
     summary.update({k: v for k, v in info.items() if k != "log"})
-    if args.out:
-        from quadmpc.figures import write_flight_figures
+    from quadmpc.figures import write_flight_figures
 
-        written = write_flight_figures(record, args.out)
-        summary["figures"] = args.out
-        summary["figure_files"] = [str(p) for p in written]
+    written = write_flight_figures(record, figures_dir)
+    summary["figures"] = figures_dir
+    summary["figure_files"] = [str(p) for p in written]
     if args.json:
         print(json.dumps(summary))
     else:
