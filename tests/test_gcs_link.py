@@ -194,7 +194,7 @@ def test_takeoff_altitude_conventions_on_the_wire(session):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("session", [GcsSettings(gcs_loss_timeout_s=1.0, gcs_loss_action="land")], indirect=True)
+@pytest.mark.parametrize("session", [GcsSettings(gcs_loss_timeout_s=1.5, gcs_loss_action="land")], indirect=True)
 def test_gcs_heartbeat_loss_lands_and_sim_loss_is_reported(session):
     vehicle, client = session
     client.heartbeat()
@@ -207,7 +207,7 @@ def test_gcs_heartbeat_loss_lands_and_sim_loss_is_reported(session):
         if client.wait("GLOBAL_POSITION_INT", 0.2, lambda g: abs(g.relative_alt - 1500) < 150):
             break
     assert not vehicle.gc.failsafes.gcs.lost and vehicle.gc.failsafes.gcs.losses == 0
-    # Silence: after 1 s the failsafe lands.
+    # Silence: after 1.5 s the failsafe lands.
     text = client.wait("STATUSTEXT", 5.0, lambda s: "Failsafe" in s.text)
     assert text is not None and "land" in text.text
     hb = client.wait("HEARTBEAT", 2.0, lambda h: h.custom_mode == FlightMode.LAND.custom_mode)
