@@ -42,7 +42,6 @@ def gcs_options_from_args(args: argparse.Namespace, config):  # noqa: ANN001, AN
     import dataclasses
 
     from autopilot.gcs_link import GcsLinkOptions
-    from autopilot.gcs_settings import GcsSettings
 
     def target(host: str | None, port: int | None, default_host: str, default_port: int):
         port = default_port if port is None else port
@@ -63,8 +62,12 @@ def gcs_options_from_args(args: argparse.Namespace, config):  # noqa: ANN001, AN
         changes["takeoff_alt_m"] = args.takeoff_alt
     if args.signing_key_file is not None:
         changes["signing_key_file"] = args.signing_key_file
-    settings = dataclasses.replace(GcsSettings(), **changes)
-    settings.validate()
+    # The [gcs] section of the configuration, with the command line's changes on top.
+    settings = dataclasses.replace(config.gcs, **changes)
+    try:
+        settings.validate()
+    except ValueError as exc:
+        raise ValueError(f"gcs.{exc}") from None
     return options, settings
 
 

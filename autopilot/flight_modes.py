@@ -31,7 +31,7 @@ from typing import Final, Literal
 
 import numpy as np
 
-from autopilot.gcs_settings import GcsSettings
+from quadmpc.config import GcsSettings
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import FloatArray, I_GAMMA, N_STATES, POS, VEL
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from autopilot.failsafe import Failsafes
 from autopilot.flight_modes import FlightMode, FlightModes, LandedState, Outcome, mode_from_custom_mode, takeoff_altitude_above_home
-from autopilot.gcs_settings import GcsSettings
+from quadmpc.config import GcsSettings
 from autopilot.mission import MissionProtocol, mpc_path_mission
 from autopilot.parameters import ControllerRebuilder, ParameterTable
 from autopilot.signing import SigningKey, enable_signing

@@ -24,8 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Final, Literal
 
-from autopilot.gcs_settings import FAILSAFE_ACTIONS, GcsSettings
-from quadmpc.config import Config, ConfigError
+from quadmpc.config import FAILSAFE_ACTIONS, Config, ConfigError, GcsSettings
 
 CONTROLLERS: Final = ("lmpc", "offset-free", "nmpc")
 PX4_DLL_ACTIONS: Final = {1: "hold", 2: "return", 3: "land"}

@@ -410,10 +410,9 @@ def _open_ground_control(config: Config, controller_name: str, options: Autopilo
     if options.scenario is not None or not options.gcs_links:
         return None
     from autopilot.gcs_link import GcsLinkOptions, GroundControl
-    from autopilot.gcs_settings import GcsSettings
     from autopilot.signing import load_signing_key
 
-    settings = options.gcs_settings or GcsSettings()
+    settings = options.gcs_settings or config.gcs
     key = load_signing_key(settings.signing_key_file, settings.signing_key_env)
     gc = GroundControl(config, settings, options.gcs or GcsLinkOptions(), controller_name=controller_name,
                        signing_key=key, err=err)

@@ -60,7 +60,7 @@ def add_flight_options(parser: argparse.ArgumentParser, scenario_default: str | 
     parser.add_argument("--target", type=_parse_target, metavar="X,Y,Z,YAW", help="reference of the step scenario")
     parser.add_argument("--bias", type=float, help="added to all four rotor commands (default -0.1, as the course)")
     parser.add_argument("--duration", type=float, metavar="S", help="flight length in seconds (the scenario's by default)")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="simulated clock")
+    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="simulated clock (default lockstep with --scenario; sitl and autopilot alone without one: realtime)")
     parser.add_argument("--speed", type=float, default=1.0, metavar="X", help="real-time speed factor")
     parser.add_argument("--vehicle", type=int, metavar="N", help="MAVLink system id and Zenoh vehicle name (default 1)")
     parser.add_argument("--home", type=_parse_home, metavar="LAT,LON,ALT_M", help="home position (46.5191,6.5668,400.0)")

@@ -17,8 +17,7 @@ import numpy as np
 
 from autopilot.controllers import make_controller
 from autopilot.gcs_link import GcsLinkOptions, GroundControl
-from autopilot.gcs_settings import GcsSettings
-from quadmpc.config import Config, PlantSettings
+from quadmpc.config import Config, GcsSettings, PlantSettings
 from quadmpc.vehicle import N_ROTORS, N_STATES
 from sitl.ground import ground_contact
 from sitl.plant import Plant

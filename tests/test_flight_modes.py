@@ -21,7 +21,7 @@ from autopilot.flight_modes import (
     px4_custom_mode,
     takeoff_altitude_above_home,
 )
-from autopilot.gcs_settings import GcsSettings
+from quadmpc.config import GcsSettings
 from quadmpc.vehicle import I_GAMMA, N_STATES, POS, VEL
 
 DT = 0.1

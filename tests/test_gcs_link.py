@@ -14,7 +14,7 @@ import pytest
 
 from autopilot.flight_modes import FlightMode
 from autopilot.gcs_link import CAPABILITIES, FLIGHT_SW_VERSION, course_yaw_from_ned_yaw, heartbeat_message
-from autopilot.gcs_settings import GcsSettings
+from quadmpc.config import GcsSettings
 from quadmpc.frames import geodetic_from_local_enu, HomePosition
 from quadmpc.mavlink_transport import free_udp_port, mavlink2 as m
 from gcs_harness import GcsClient, HarnessVehicle

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from autopilot.gcs_settings import GcsSettings
+from quadmpc.config import GcsSettings
 from autopilot.parameters import PARAMETERS, ControllerRebuilder, ParameterTable
 from quadmpc.config import Config
 from quadmpc.mavlink_transport import free_udp_port, mavlink2 as m

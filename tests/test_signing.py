@@ -101,7 +101,7 @@ def test_signed_client_commands_unsigned_and_wrong_key_refused():
 
 def test_signing_key_from_settings_env_is_not_logged(monkeypatch, capsys):
     from autopilot.gcs_link import GcsLinkOptions, GroundControl
-    from autopilot.gcs_settings import GcsSettings
+    from quadmpc.config import GcsSettings
     from quadmpc.config import Config
 
     monkeypatch.setenv("QUADMPC_MAVLINK_KEY", KEY.hex())

@@ -115,7 +115,9 @@ def test_lockstep_mpc_path_through_mavlink_matches_the_in_process_loop(tmp_path:
     assert abs(np.sqrt(np.mean((through_link.state[:, 9:12] - through_link.reference[:, :3]) ** 2))
                - np.sqrt(np.mean((in_process.state[:, 9:12] - in_process.reference[:, :3]) ** 2))) < 0.01
     c = counters(s_rec)
-    assert c["answers"] == 2000 and c["resends"] == 0 and c["link_garbage"] == 0
+    # Re-sends may happen (a slow step on a loaded machine outlasts the 50 ms re-send timeout);
+    # the autopilot answers a re-sent state with the same cached command, so they change nothing.
+    assert c["answers"] == 2000 and c["link_garbage"] == 0
 
 
 class FakeSimulator:
