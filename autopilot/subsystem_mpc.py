@@ -24,9 +24,13 @@ How it is solved, and why it is fast:
 - Otherwise the dual active-set method of autopilot/dual_active_set.py solves it, warm-started
   from the previous working set shifted by one step (usually already optimal: one Cholesky
   factorisation of at most N x N), exactly on its active set. If it does not converge in
-  `active_set_max_iter` working-set changes (or its final check fails), OSQP (set up once,
-  polished) solves the same QP and the step's `solver` says "osqp-fallback"; if it proves the QP
-  infeasible, the soft QP follows directly. `qp_solver="osqp"` uses OSQP every time.
+  `active_set_max_iter` working-set changes, its final check fails, or it proves the QP
+  infeasible (which a QP infeasible by a measurement quantum is, and OSQP accepts at its eps_abs),
+  OSQP (set up once, polished) solves the same QP and the step's `solver` says "osqp-fallback".
+  `qp_solver="osqp"` uses OSQP every time.
+- A tilt bound of step 1 that no input in the box can meet is moved to what the full input
+  reaches (see `_reachable_first_state_rows`): the common case of a quantum-infeasible QP, solved
+  exactly instead of by a fallback.
 - Fallback chain, never raising: nominal QP -> soft QP (OSQP; no terminal set, the state
   constraints relaxed by one slack per row with an exact L1 penalty) -> saturated LQR. The step
   says which law and which solver were used.
@@ -278,6 +282,10 @@ class SubsystemMpc:
         self._rows_x = np.vstack(rows_x)  # row values of the LQR plan (c = 0) per unit dx_0
         self._m = A_nom.shape[0]
         hessian = 2.0 * float(design.R + design.B_P_B)
+        # The step-1 state rows depend on c_0 alone (row N + j = g_j c_0); the first input row is c_0.
+        first = A_nom[N:N + self._state_G.shape[0]]
+        assert np.allclose(first[:, 1:], 0.0) and np.allclose(A_nom[0], np.eye(N)[0])
+        self._first_state_gain = first[:, 0].copy()
         self._active_set = LeastNormPolytopeQp(A_nom, tolerance=solver.active_set_tolerance,
                                                max_iter=solver.active_set_max_iter)
         self._shift_map = self._working_set_shift()
@@ -392,6 +400,29 @@ class SubsystemMpc:
             self._target_key, self._target_value = key, self.target_problem.solve(reference, disturbance)
         return self._target_value
 
+    def _reachable_first_state_rows(self, lo_c: FloatArray, hi_c: FloatArray, details: list[str]) -> None:
+        """Move a state bound of step 1 that no input in the box can meet to the nearest value one
+        can (in place), so the QP stays feasible.
+
+        The state at step 1 depends on the first input alone: row N (+ j) is g_j c_0 and the first
+        input row is c_0 itself. After a plan that rode the tilt bound while braking at full input,
+        the next measurement can put that bound out of reach by a rounding or measurement quantum
+        (1.7e-9 rad seen through MAVLink's float32 angles): the exact QP is infeasible, and the
+        soft QP would be a needless fallback. The bound then becomes what the full input reaches,
+        which is also what the soft QP's exact penalty would choose.
+        """
+        c_lo, c_hi = lo_c[0], hi_c[0]
+        for j in range(self._state_G.shape[0]):
+            row = self.N + j
+            g = self._first_state_gain[j]
+            reach_lo, reach_hi = sorted((g * c_lo, g * c_hi))
+            if reach_hi < lo_c[row]:
+                details.append(f"step-1 state bound out of reach by {lo_c[row] - reach_hi:.3g}: moved to it")
+                lo_c[row] = reach_hi
+            elif reach_lo > hi_c[row]:
+                details.append(f"step-1 state bound out of reach by {reach_lo - hi_c[row]:.3g}: moved to it")
+                hi_c[row] = reach_lo
+
     def step(self, state: FloatArray, reference: float, disturbance: float | FloatArray = 0.0) -> SubsystemStep:
         """The input for the measured or estimated subsystem state (n,) and the output reference
         (m or rad); `disturbance` is the estimated input disturbance d (input units). Never raises."""
@@ -405,14 +436,16 @@ class SubsystemMpc:
         lo, hi = self._target_bounds(target)
         offsets = self._rows_x @ dx0  # the row values of the LQR plan (c = 0)
         lo_c, hi_c = lo - offsets, hi - offsets
+        details: list[str] = []
+        if self._n_state:
+            self._reachable_first_state_rows(lo_c, hi_c, details)
 
         if self.solver.explicit_shortcut and target.feasible and lo_c.max() <= 0.0 and hi_c.min() >= 0.0:
             self._last_working_set = None
             return self._result(target, dx0, np.zeros(self.N), "optimal", 0, 0.0, explicit=True,
-                                solver="explicit")
+                                solver="explicit", detail="; ".join(details))
 
-        iterations, solve_time, details = 0, 0.0, []
-        nominal_infeasible = False
+        iterations, solve_time = 0, 0.0
         if not target.feasible:
             details.append(f"target: {target.reason}")
         elif self.solver.qp_solver == "active-set":
@@ -425,11 +458,13 @@ class SubsystemMpc:
                 shifted = self._shift_map[res_as.active_rows]
                 keep = shifted >= 0
                 self._last_working_set = (shifted[keep], res_as.active_signs[keep])
-                return self._result(target, dx0, res_as.x, "optimal", iterations, solve_time, solver="active-set")
+                return self._result(target, dx0, res_as.x, "optimal", iterations, solve_time, solver="active-set",
+                                    detail="; ".join(details))
             self._last_working_set = None
+            # Infeasible too: a QP infeasible by a rounding or measurement quantum (3.4e-9 rad on a
+            # step-2 tilt row seen through MAVLink) is one OSQP accepts at its eps_abs.
             details.append(f"nominal QP: active set {res_as.status}")
-            nominal_infeasible = res_as.status == "infeasible"
-        if target.feasible and not nominal_infeasible:
+        if target.feasible:
             self._nominal.update(l=lo_c, u=hi_c)
             res, its, t = self._solve(self._nominal, self._last_nominal, self.N, accept=_SOLVED)
             iterations += its

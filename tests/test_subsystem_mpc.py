@@ -98,6 +98,25 @@ def test_active_set_gives_way_to_osqp_when_it_does_not_converge():
     np.testing.assert_allclose(step.predicted_inputs, U, atol=1e-4)
 
 
+@pytest.mark.parametrize("solver", ["active-set", "osqp"])
+@pytest.mark.parametrize("omega", [-0.02, -0.1])
+def test_a_step_one_tilt_bound_out_of_reach_by_a_quantum_moves_to_the_reachable_value(omega, solver):
+    """Even the full input leaves the tilt at step 1 1e-9 rad past the bound (a plan that rode the
+    bound, then a measurement quantum): that bound moves to what the full input reaches and the
+    nominal QP stays, instead of a soft-QP fallback; the rest of the plan keeps the bound."""
+    s = SYSTEMS["x"]
+    c = s.spec.constrained_state
+    u = s.spec.input_max if s.B[c, 0] > 0 else s.spec.input_min
+    beta = (-TILT - 1e-9 - s.B[c, 0] * u - s.A[c, 0] * omega) / s.A[c, c]
+    x0 = np.array([omega, beta, 0.0, 0.0])
+    step = _mpc("x", explicit_shortcut=False, qp_solver=solver).step(x0, 0.0)
+    assert step.status == "optimal" and step.solver == solver and "out of reach" in step.detail
+    tol = 1e-9 if solver == "active-set" else 1e-4  # exact on its active set; OSQP's eps
+    assert step.predicted_inputs[0] == pytest.approx(u, abs=tol)
+    assert step.predicted_states[1, c] == pytest.approx(-TILT - 1e-9, abs=tol)
+    assert np.max(np.abs(step.predicted_states[2:, c])) <= TILT + tol
+
+
 def _clarabel_least_norm(A, lower, upper):
     c = cp.Variable(A.shape[1])
     finite = np.isfinite(lower)
