@@ -72,8 +72,12 @@ def states_figure(record: FlightRecord, path: Path) -> Path:
         ax.grid(True, alpha=0.3)
     axes.flat[0].legend(fontsize=8)
     ax = axes.flat[3]
-    ax.plot(t, record.reference[:, 3], color="0.6", drawstyle="steps-post", label="reference")
-    ax.plot(t, record.state[:, I_GAMMA], color="k", label="yaw")
+    # The course integrates yaw (theta_dot = omega), so after whole turns the vehicle's yaw is the
+    # reference plus 2 pi k; draw the copy of the reference the controller aims at.
+    yaw = record.state[:, I_GAMMA]
+    yaw_ref = record.reference[:, 3] + 2 * np.pi * np.round((yaw - record.reference[:, 3]) / (2 * np.pi))
+    ax.plot(t, yaw_ref, color="0.6", drawstyle="steps-post", label="reference (nearest turn)")
+    ax.plot(t, yaw, color="k", label="yaw")
     ax.set_ylabel("yaw [rad]")
     ax.grid(True, alpha=0.3)
     ax = axes.flat[4]
