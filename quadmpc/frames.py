@@ -142,10 +142,61 @@ def _rotation3(rotation: ArrayLike) -> FloatArray:
     return r
 
 
+def _course_rotation_rows(alpha: float, beta: float, gamma: float) -> tuple[float, ...]:
+    """The nine entries (row major) of R_c = Rx(alpha) Ry(beta) Rz(gamma), in scalars.
+
+    The hot path of every HIL_STATE: numpy's per-call cost on 3x3 products is ten times the arithmetic.
+    """
+    sa, ca = math.sin(alpha), math.cos(alpha)
+    sb, cb = math.sin(beta), math.cos(beta)
+    sg, cg = math.sin(gamma), math.cos(gamma)
+    return (cb * cg, -cb * sg, sb,
+            ca * sg + sa * sb * cg, ca * cg - sa * sb * sg, -sa * cb,
+            sa * sg - ca * sb * cg, sa * cg + ca * sb * sg, ca * cb)
+
+
+def _wrap(a: float) -> float:
+    """wrap_angle for one float (same formula: Python's float % floors like np.mod)."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def _course_attitude_of(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+                        r20: float, r21: float, r22: float) -> tuple[float, float, float]:
+    """course_attitude_from_rotation on the nine entries of R (row major); wrapped angles."""
+    # Expanded: R[0] = [cb cg, -cb sg, sb]; R[1, 2] = -sa cb; R[2, 2] = ca cb.
+    cos_beta = math.hypot(r00, r01)
+    beta = math.atan2(r02, cos_beta)
+    alpha = 0.0 if cos_beta < _GIMBAL_LOCK_COS else math.atan2(-r12, r22)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    # Rx(alpha)^T R = Ry(beta) Rz(gamma), whose row 1 is [sg, cg, 0].
+    gamma = math.atan2(ca * r10 + sa * r20, ca * r11 + sa * r21)
+    return _wrap(alpha), _wrap(beta), _wrap(gamma)
+
+
+def _ned_euler_of(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+                  r20: float, r21: float, r22: float) -> tuple[float, float, float]:
+    """ned_euler_from_rotation on the nine entries of R_nb (row major); wrapped angles."""
+    # Expanded: R[2] = [-sp, cp sr, cp cr]; R[0, 0] = cy cp; R[1, 0] = sy cp.
+    cos_pitch = math.hypot(r21, r22)
+    pitch = math.atan2(-r20, cos_pitch)
+    roll = 0.0 if cos_pitch < _GIMBAL_LOCK_COS else math.atan2(r21, r22)
+    cr, sr = math.cos(roll), math.sin(roll)
+    # R Rx(roll)^T = Rz(yaw) Ry(pitch), whose column 1 is [-sy, cy, 0].
+    yaw = math.atan2(sr * r02 - cr * r01, cr * r11 - sr * r12)
+    return _wrap(roll), _wrap(pitch), _wrap(yaw)
+
+
+def _ned_rows_of_course_rows(c: tuple[float, ...]) -> tuple[float, ...]:
+    """R_nb = ENU_TO_NED @ R_c @ FLU_TO_FRD.T on row-major entries: rows (1, 0, -2), columns (0, -1, -2)."""
+    return (c[3], -c[4], -c[5],
+            c[0], -c[1], -c[2],
+            -c[6], c[7], c[8])
+
+
 def rotation_from_course_attitude(theta_rad: ArrayLike) -> FloatArray:
     """R_c = Rx(alpha) Ry(beta) Rz(gamma): body FLU -> world ENU, for theta = (alpha, beta, gamma) in rad."""
     alpha, beta, gamma = _angles3(theta_rad, "course attitude")
-    return _rot_x(alpha) @ _rot_y(beta) @ _rot_z(gamma)
+    return np.array(_course_rotation_rows(alpha, beta, gamma)).reshape(3, 3)
 
 
 def course_attitude_from_rotation(rotation_enu_flu: ArrayLike) -> FloatArray:
@@ -155,15 +206,7 @@ def course_attitude_from_rotation(rotation_enu_flu: ArrayLike) -> FloatArray:
     and gamma carries the whole remaining rotation. Near it, gamma is computed from alpha so that
     the angles reproduce the matrix even when alpha alone is poorly conditioned.
     """
-    r = _rotation3(rotation_enu_flu)
-    # Expanded: R[0] = [cb cg, -cb sg, sb]; R[1, 2] = -sa cb; R[2, 2] = ca cb.
-    cos_beta = math.hypot(r[0, 0], r[0, 1])
-    beta = math.atan2(r[0, 2], cos_beta)
-    alpha = 0.0 if cos_beta < _GIMBAL_LOCK_COS else math.atan2(-r[1, 2], r[2, 2])
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    # Rx(alpha)^T R = Ry(beta) Rz(gamma), whose row 1 is [sg, cg, 0].
-    gamma = math.atan2(ca * r[1, 0] + sa * r[2, 0], ca * r[1, 1] + sa * r[2, 1])
-    return wrap_angle(np.array([alpha, beta, gamma]))
+    return np.array(_course_attitude_of(*_rotation3(rotation_enu_flu).ravel().tolist()))
 
 
 def rotation_from_ned_euler(euler_rad: ArrayLike) -> FloatArray:
@@ -179,15 +222,7 @@ def ned_euler_from_rotation(rotation_ned_frd: ArrayLike) -> FloatArray:
     yaw carries the rest (PX4's convention); near it, yaw is computed from roll so that the angles
     reproduce the matrix.
     """
-    r = _rotation3(rotation_ned_frd)
-    # Expanded: R[2] = [-sp, cp sr, cp cr]; R[0, 0] = cy cp; R[1, 0] = sy cp.
-    cos_pitch = math.hypot(r[2, 1], r[2, 2])
-    pitch = math.atan2(-r[2, 0], cos_pitch)
-    roll = 0.0 if cos_pitch < _GIMBAL_LOCK_COS else math.atan2(r[2, 1], r[2, 2])
-    cr, sr = math.cos(roll), math.sin(roll)
-    # R Rx(roll)^T = Rz(yaw) Ry(pitch), whose column 1 is [-sy, cy, 0].
-    yaw = math.atan2(sr * r[0, 2] - cr * r[0, 1], cr * r[1, 1] - sr * r[1, 2])
-    return wrap_angle(np.array([roll, pitch, yaw]))
+    return np.array(_ned_euler_of(*_rotation3(rotation_ned_frd).ravel().tolist()))
 
 
 def ned_rotation_from_course_rotation(rotation_enu_flu: ArrayLike) -> FloatArray:
@@ -343,6 +378,9 @@ def geodetic_from_ecef(ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray, Float
     Not defined at the Earth's centre.
     """
     xyz = np.asarray(ecef_m, dtype=np.float64)
+    if xyz.shape == (3,):
+        lat_deg, lon_deg, h_m = _geodetic_of_ecef(*xyz.tolist())
+        return np.float64(lat_deg), np.float64(lon_deg), np.float64(h_m)
     x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
     a, b, e2 = WGS84_A_M, WGS84_B_M, WGS84_E2
     ep2 = (a * a - b * b) / (b * b)
@@ -376,6 +414,44 @@ def geodetic_from_ecef(ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray, Float
     return np.degrees(lat), np.degrees(lon), h
 
 
+def _geodetic_of_ecef(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """geodetic_from_ecef for one point in Python floats (the same steps; numpy costs ~20x on scalars)."""
+    a, b, e2 = WGS84_A_M, WGS84_B_M, WGS84_E2
+    ep2 = (a * a - b * b) / (b * b)
+    p = math.hypot(x, y)
+    f = 54.0 * b * b * z * z
+    g = p * p + (1.0 - e2) * z * z - e2 * (a * a - b * b)
+    c = e2 * e2 * f * p * p / (g * g * g)
+    s = math.cbrt(1.0 + c + math.sqrt(c * c + 2.0 * c))
+    k = s + 1.0 + 1.0 / s
+    pp = f / (3.0 * k * k * g * g)
+    q = math.sqrt(1.0 + 2.0 * e2 * e2 * pp)
+    r0 = (-pp * e2 * p / (1.0 + q)
+          + math.sqrt(max(0.5 * a * a * (1.0 + 1.0 / q) - pp * (1.0 - e2) * z * z / (q * (1.0 + q))
+                          - 0.5 * pp * p * p, 0.0)))
+    v = math.sqrt((p - e2 * r0) ** 2 + (1.0 - e2) * z * z)
+    z0 = b * b * z / (a * v)
+    lat = math.atan2(z + ep2 * z0, p)
+    for _ in range(2):
+        sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+        n = a / math.sqrt(1.0 - e2 * sin_lat * sin_lat)
+        h = p * cos_lat + z * sin_lat - a * a / n
+        lat = math.atan2(z * (n + h), p * (n * (1.0 - e2) + h))
+    sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+    n = a / math.sqrt(1.0 - e2 * sin_lat * sin_lat)
+    h = p * cos_lat + z * sin_lat - a * a / n
+    return math.degrees(lat), math.degrees(math.atan2(y, x)), h
+
+
+def _ecef_of_geodetic(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+    """ecef_from_geodetic for one point in Python floats."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+    n = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * sin_lat * sin_lat)
+    return ((n + alt_m) * cos_lat * math.cos(lon), (n + alt_m) * cos_lat * math.sin(lon),
+            (n * (1.0 - WGS84_E2) + alt_m) * sin_lat)
+
+
 def _enu_basis(home: HomePosition) -> FloatArray:
     """Rows: the east, north and up unit vectors of the tangent plane at home, in ECEF."""
     lat, lon = math.radians(home.lat_deg), math.radians(home.lon_deg)
@@ -394,6 +470,34 @@ def _tangent_plane(home: tuple[float, float, float]) -> tuple[FloatArray, FloatA
     basis = _enu_basis(h0)
     basis.setflags(write=False)
     return origin, basis
+
+
+@lru_cache(maxsize=16)
+def _tangent_plane_floats(home: tuple[float, float, float]) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+    """_tangent_plane as Python floats: the ECEF origin and the ENU basis rows (row major)."""
+    origin, basis = _tangent_plane(home)
+    return tuple(origin.tolist()), tuple(basis.ravel().tolist())
+
+
+def _geodetic_of_local_enu(e: float, n: float, u: float, home: tuple[float, float, float]
+                           ) -> tuple[float, float, float]:
+    """geodetic_from_local_enu for one point in Python floats."""
+    (ox, oy, oz), b = _tangent_plane_floats(home)
+    return _geodetic_of_ecef(ox + e * b[0] + n * b[3] + u * b[6],
+                             oy + e * b[1] + n * b[4] + u * b[7],
+                             oz + e * b[2] + n * b[5] + u * b[8])
+
+
+def _local_enu_of_geodetic(lat_deg: float, lon_deg: float, alt_m: float, home: tuple[float, float, float]
+                           ) -> tuple[float, float, float]:
+    """local_enu_from_geodetic for one point in Python floats."""
+    (ox, oy, oz), b = _tangent_plane_floats(home)
+    x, y, z = _ecef_of_geodetic(lat_deg, lon_deg, alt_m)
+    # Subtract before rotating so the small difference is formed at full precision.
+    dx, dy, dz = x - ox, y - oy, z - oz
+    return (b[0] * dx + b[1] * dy + b[2] * dz,
+            b[3] * dx + b[4] * dy + b[5] * dz,
+            b[6] * dx + b[7] * dy + b[8] * dz)
 
 
 def geodetic_from_local_enu(position_enu_m: ArrayLike,
@@ -481,29 +585,49 @@ class HilStateFields:
     """Specific force along body FRD z (mG), int16; about -1000 at rest."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.time_usec, (int, np.integer)) and 0 <= self.time_usec <= UINT64_MAX):
-            raise ValueError(f"time_usec: must be an integer in [0, 2^64), got {self.time_usec!r}")
-        for name in ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"):
-            value = getattr(self, name)
+        values = self.__dict__
+        time_usec = values["time_usec"]
+        if not (isinstance(time_usec, (int, np.integer)) and 0 <= time_usec <= UINT64_MAX):
+            raise ValueError(f"time_usec: must be an integer in [0, 2^64), got {time_usec!r}")
+        for name in _FLOAT_FIELD_NAMES:
+            value = values[name]
             if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
                 raise ValueError(f"{name}: must be a finite number, got {value!r}")
         for name, (lo, hi) in _INT_FIELD_RANGES.items():
-            value = getattr(self, name)
+            value = values[name]
             if not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
                 raise ValueError(f"{name}: must be an integer in [{lo}, {hi}], got {value!r}")
 
     @classmethod
     def from_message(cls, msg: Any) -> HilStateFields:
         """From any object with the HIL_STATE attribute names (a pymavlink MAVLink_hil_state_message)."""
-        names = [f.name for f in dataclass_fields(cls)]
-        missing = [n for n in names if not hasattr(msg, n)]
-        if missing:
-            raise ValueError(f"not a HIL_STATE message: missing {', '.join(missing)}")
-        return cls(**{n: getattr(msg, n) for n in names})
+        try:
+            values = [getattr(msg, n) for n in _HIL_STATE_FIELD_NAMES]
+        except AttributeError:
+            missing = [n for n in _HIL_STATE_FIELD_NAMES if not hasattr(msg, n)]
+            raise ValueError(f"not a HIL_STATE message: missing {', '.join(missing)}") from None
+        return cls(*values)
+
+    @classmethod
+    def _of_valid(cls, *values: int | float) -> HilStateFields:
+        """Without the checks, for values that are valid by construction (hil_state_from_truth's)."""
+        fields = object.__new__(cls)
+        fields.__dict__.update(zip(_HIL_STATE_FIELD_NAMES, values))
+        return fields
 
     def as_kwargs(self) -> dict[str, int | float]:
         """Keyword arguments for pymavlink's ``hil_state_send`` / ``hil_state_encode``."""
-        return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
+        values = self.__dict__
+        return {n: values[n] for n in _HIL_STATE_FIELD_NAMES}
+
+    def as_tuple(self) -> tuple[int | float, ...]:
+        """The values in wire-definition order: positional arguments of ``MAVLink_hil_state_message``."""
+        values = self.__dict__
+        return tuple(values[n] for n in _HIL_STATE_FIELD_NAMES)
+
+
+_HIL_STATE_FIELD_NAMES: Final = tuple(f.name for f in dataclass_fields(HilStateFields))
+_FLOAT_FIELD_NAMES: Final = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
 
 
 def _saturated_int(value: float, limits: tuple[int, int]) -> int:
@@ -532,35 +656,39 @@ def hil_state_from_truth(x12: ArrayLike, accel_world_m_s2: ArrayLike,
     """
     x = np.asarray(x12, dtype=np.float64)
     accel = np.asarray(accel_world_m_s2, dtype=np.float64)
-    if x.shape != (N_STATES,) or not np.all(np.isfinite(x)):
+    # In Python floats, with the same conversions as the array functions above (one HIL_STATE per
+    # state period: numpy's per-call cost on 3-vectors was most of the encoding time).
+    xs, accels = x.tolist(), accel.tolist()
+    if x.shape != (N_STATES,) or not all(map(math.isfinite, xs)):
         raise ValueError(f"x12: expected {N_STATES} finite numbers, got shape {x.shape}")
-    if accel.shape != (3,) or not np.all(np.isfinite(accel)):
+    if accel.shape != (3,) or not all(map(math.isfinite, accels)):
         raise ValueError(f"accel_world_m_s2: expected 3 finite numbers, got {accel}")
     if not isinstance(time_usec, (int, np.integer)) or not 0 <= time_usec <= UINT64_MAX:
         raise ValueError(f"time_usec: must be an integer in [0, 2^64), got {time_usec!r}")
 
-    rotation_c = rotation_from_course_attitude(x[THETA])
-    roll, pitch, yaw = ned_euler_from_rotation(ned_rotation_from_course_rotation(rotation_c))
-    rates_frd = frd_rates_from_course_omega(x[OMEGA])
-    lat_deg, lon_deg, alt_m = geodetic_from_local_enu(x[POS], home)
-    vel_ned = ned_from_enu(x[VEL])
-    specific_force_flu = rotation_c.T @ (accel - np.array([0.0, 0.0, -gravity_m_s2]))
-    specific_force_frd_mg = frd_from_flu(specific_force_flu) / (STANDARD_GRAVITY_M_S2 * 1e-3)
+    wx, wy, wz, alpha, beta, gamma, ve, vn, vu, pe, pn, pu = xs
+    ax, ay, az = accels
+    c = _course_rotation_rows(alpha, beta, gamma)
+    roll, pitch, yaw = _ned_euler_of(*_ned_rows_of_course_rows(c))
+    lat_deg, lon_deg, alt_m = _geodetic_of_local_enu(pe, pn, pu, tuple(home))
+    # Specific force in body FLU, R_c^T (a - g_vector), then FLU -> FRD (negate y and z), in mG.
+    fx, fy, fz = ax, ay, az + gravity_m_s2
+    sf_x = (c[0] * fx + c[3] * fy + c[6] * fz) / (STANDARD_GRAVITY_M_S2 * 1e-3)
+    sf_y = -(c[1] * fx + c[4] * fy + c[7] * fz) / (STANDARD_GRAVITY_M_S2 * 1e-3)
+    sf_z = -(c[2] * fx + c[5] * fy + c[8] * fz) / (STANDARD_GRAVITY_M_S2 * 1e-3)
 
-    return HilStateFields(
-        time_usec=int(time_usec),
-        roll=float(roll), pitch=float(pitch), yaw=float(yaw),
-        rollspeed=float(rates_frd[0]), pitchspeed=float(rates_frd[1]), yawspeed=float(rates_frd[2]),
-        lat=_saturated_int(float(lat_deg) * 1e7, INT32_RANGE),
-        lon=_saturated_int(float(lon_deg) * 1e7, INT32_RANGE),
-        alt=_saturated_int(float(alt_m) * 1e3, INT32_RANGE),
-        vx=_saturated_int(vel_ned[0] * 100.0, INT16_RANGE),
-        vy=_saturated_int(vel_ned[1] * 100.0, INT16_RANGE),
-        vz=_saturated_int(vel_ned[2] * 100.0, INT16_RANGE),
-        xacc=_saturated_int(specific_force_frd_mg[0], INT16_RANGE),
-        yacc=_saturated_int(specific_force_frd_mg[1], INT16_RANGE),
-        zacc=_saturated_int(specific_force_frd_mg[2], INT16_RANGE),
-    )
+    # Valid by construction (finite inputs, saturated integers): the field checks are skipped.
+    return HilStateFields._of_valid(
+        int(time_usec), roll, pitch, yaw, wx, -wy, -wz,
+        _saturated_int(lat_deg * 1e7, INT32_RANGE),
+        _saturated_int(lon_deg * 1e7, INT32_RANGE),
+        _saturated_int(alt_m * 1e3, INT32_RANGE),
+        _saturated_int(vn * 100.0, INT16_RANGE),
+        _saturated_int(ve * 100.0, INT16_RANGE),
+        _saturated_int(-vu * 100.0, INT16_RANGE),
+        _saturated_int(sf_x, INT16_RANGE),
+        _saturated_int(sf_y, INT16_RANGE),
+        _saturated_int(sf_z, INT16_RANGE))
 
 
 def course_state_from_hil_state(fields: HilStateFields,
@@ -573,12 +701,22 @@ def course_state_from_hil_state(fields: HilStateFields,
     gamma in (-pi, pi]: unwrap against the previous estimate if the yaw may pass pi.
     The acceleration fields are not part of the state: see `specific_force_frd_from_hil_state`.
     """
-    x = np.zeros(N_STATES)
-    x[OMEGA] = course_omega_from_frd_rates([fields.rollspeed, fields.pitchspeed, fields.yawspeed])
-    x[THETA] = course_attitude_from_ned_euler([fields.roll, fields.pitch, fields.yaw])
-    x[VEL] = enu_from_ned(np.array([fields.vx, fields.vy, fields.vz], dtype=np.float64) / 100.0)
-    x[POS] = local_enu_from_geodetic(fields.lat * 1e-7, fields.lon * 1e-7, fields.alt * 1e-3, home)
-    return x
+    # In Python floats, with the same conversions as the array functions above (every HIL_STATE).
+    roll, pitch, yaw = float(fields.roll), float(fields.pitch), float(fields.yaw)
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    sy, cy = math.sin(yaw), math.cos(yaw)
+    # R_nb = Rz(yaw) Ry(pitch) Rx(roll), row major.
+    n00, n01, n02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    n10, n11, n12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    n20, n21, n22 = -sp, cp * sr, cp * cr
+    # R_c = ENU_TO_NED.T @ R_nb @ FLU_TO_FRD: rows (1, 0, -2), columns (0, -1, -2).
+    alpha, beta, gamma = _course_attitude_of(n10, -n11, -n12, n00, -n01, -n02, -n20, n21, n22)
+    e, n, u = _local_enu_of_geodetic(fields.lat * 1e-7, fields.lon * 1e-7, fields.alt * 1e-3, tuple(home))
+    return np.array([float(fields.rollspeed), -float(fields.pitchspeed), -float(fields.yawspeed),
+                     alpha, beta, gamma,
+                     fields.vy / 100.0, fields.vx / 100.0, -fields.vz / 100.0,
+                     e, n, u], dtype=np.float64)
 
 
 def specific_force_frd_from_hil_state(fields: HilStateFields) -> FloatArray:

@@ -27,7 +27,7 @@ def hil_state_message(truth12: FloatArray, accel_world_m_s2: FloatArray, home: H
                       time_usec: int, gravity_m_s2: float) -> MAVLinkMessage:
     """The HIL_STATE message of a course-frame truth state at simulated time time_usec (us)."""
     fields = hil_state_from_truth(truth12, accel_world_m_s2, home, time_usec, gravity_m_s2=gravity_m_s2)
-    return mavlink2.MAVLink_hil_state_message(**fields.as_kwargs())
+    return mavlink2.MAVLink_hil_state_message(*fields.as_tuple())
 
 
 def simulator_heartbeat() -> MAVLinkMessage:
@@ -54,16 +54,21 @@ def actuator_command_from_message(message: MAVLinkMessage) -> ActuatorCommand:
 
     Controls of a disarmed autopilot (mode without SAFETY_ARMED) give zero thrust, as ESCs do.
     """
-    controls = np.asarray(message.controls[:N_ROTORS], dtype=float)
-    if not np.all(np.isfinite(controls)):
-        raise ValueError(f"controls must be finite, got {controls}")
+    try:
+        # Python floats: this runs for every state, and numpy on four numbers costs more than the checks.
+        controls = [float(c) for c in message.controls[:N_ROTORS]]
+    except (TypeError, ValueError):
+        raise ValueError(f"controls must be numbers, got {message.controls!r}") from None
+    if len(controls) != N_ROTORS or not all(map(math.isfinite, controls)):
+        raise ValueError(f"controls must be {N_ROTORS} finite numbers, got {controls}")
     # The contract's range is 0..1 for non-reversible motors; a little float slack is fine.
-    if np.any(controls < -1e-6) or np.any(controls > 1.0 + 1e-6):
+    if min(controls) < -1e-6 or max(controls) > 1.0 + 1e-6:
         raise ValueError(f"controls must lie in [0, 1], got {controls}")
     armed = bool(int(message.mode) & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
-    rotor = np.clip(controls, 0.0, 1.0) * ACTUATOR_FULL_SCALE if armed else np.zeros(N_ROTORS)
+    rotor = (np.array([min(max(c, 0.0), 1.0) * ACTUATOR_FULL_SCALE for c in controls]) if armed
+             else np.zeros(N_ROTORS))
     time_usec = int(message.time_usec)
-    if time_usec < 0 or not math.isfinite(time_usec):
+    if time_usec < 0:
         raise ValueError(f"time_usec must be >= 0, got {time_usec}")
     return ActuatorCommand(time_usec=time_usec, rotor_command=rotor, armed=armed,
                            lockstep=bool(int(message.flags) & LOCKSTEP_FLAG))

@@ -177,3 +177,69 @@ def test_hil_state_with_nan_is_refused() -> None:
 def test_mavlink2_is_selected_for_mavutil_users_too() -> None:
     assert os.environ.get("MAVLINK20") == "1"
     assert ACTUATOR_FULL_SCALE == 1.5
+
+
+# -- the hot path's scalar code against the array code it replaces ------------------------------
+
+def test_fused_course_rk4_is_rk4_over_vehicle_dynamics() -> None:
+    """sitl.integrators.course_rk4_interval against the generic rk4_interval over vehicle.dynamics,
+    with every load and with rotors clipped at both bounds."""
+    from quadmpc.vehicle import ExternalLoads, VehicleParams, dynamics
+    from sitl.integrators import course_rk4_interval, rk4_interval
+
+    params = VehicleParams()
+    loads = ExternalLoads(rotor_bias=-0.1, mass_change_kg=0.5, force_world_n=(1.0, -2.0, 0.5),
+                          moment_body_nm=(0.1, 0.2, -0.3))
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.normal(size=12) * np.repeat([1.0, 1.5, 3.0, 20.0], 3)
+        u = rng.uniform(-0.3, 1.8, 4)
+        duration, rate = float(rng.uniform(0.005, 0.2)), float(rng.choice([100.0, 250.0, 1000.0]))
+        fused = course_rk4_interval(params, loads, x, u, duration, rate)
+        generic = rk4_interval(lambda s, v: dynamics(params, s, v, loads), x, u, duration, rate)
+        np.testing.assert_allclose(fused, generic, rtol=1e-12, atol=1e-12)
+
+
+def test_hil_state_scalar_path_matches_the_array_functions() -> None:
+    """hil_state_from_truth and course_state_from_hil_state (Python floats) against the composition
+    of frames.py's array functions (rotation matrices, ECEF through numpy on many points at once)."""
+    from quadmpc import frames
+    from quadmpc.vehicle import OMEGA, POS, THETA, VEL
+
+    rng = np.random.default_rng(4)
+    n = 200
+    x = np.column_stack([rng.normal(size=(n, 3)), rng.uniform(-3.0, 3.0, (n, 3)),
+                         rng.normal(size=(n, 3)) * 10.0, rng.uniform(-5000.0, 5000.0, (n, 3))])
+    x[:, 4] = np.clip(x[:, 4], -1.5, 1.5)
+    accel = rng.normal(size=(n, 3)) * 5.0
+    home = frames.DEFAULT_HOME
+    lat, lon, alt = frames.geodetic_from_local_enu(x[:, POS], home)  # (n,) arrays: the numpy path
+    for k in range(n):
+        f = frames.hil_state_from_truth(x[k], accel[k], home, k, gravity_m_s2=9.81)
+        r_c = frames.rotation_from_course_attitude(x[k, THETA])
+        euler = frames.ned_euler_from_rotation(frames.ned_rotation_from_course_rotation(r_c))
+        np.testing.assert_allclose([f.roll, f.pitch, f.yaw], euler, atol=1e-12)
+        assert [f.rollspeed, f.pitchspeed, f.yawspeed] == frames.frd_rates_from_course_omega(x[k, OMEGA]).tolist()
+        assert abs(f.lat - lat[k] * 1e7) <= 0.5 + 1e-6 and abs(f.lon - lon[k] * 1e7) <= 0.5 + 1e-6
+        assert abs(f.alt - alt[k] * 1e3) <= 0.5 + 1e-6
+        sf = frames.frd_from_flu(r_c.T @ (accel[k] + [0.0, 0.0, 9.81])) / 9.80665e-3
+        assert np.all(np.abs(np.array([f.xacc, f.yacc, f.zacc]) - sf) <= 0.5 + 1e-6)
+        assert f == frames.HilStateFields(**f.as_kwargs())  # valid by construction, and checked
+        back = frames.course_state_from_hil_state(f, home)
+        np.testing.assert_allclose(back[THETA], frames.course_attitude_from_ned_euler([f.roll, f.pitch, f.yaw]),
+                                   atol=1e-12)
+        np.testing.assert_allclose(back[VEL], frames.enu_from_ned(np.array([f.vx, f.vy, f.vz]) / 100.0), atol=1e-15)
+        np.testing.assert_allclose(back[POS], frames.local_enu_from_geodetic(
+            np.array([f.lat * 1e-7]), np.array([f.lon * 1e-7]), np.array([f.alt * 1e-3]), home)[0], atol=1e-7)
+
+
+def test_geodetic_from_ecef_one_point_is_the_array_answer() -> None:
+    from quadmpc import frames
+
+    rng = np.random.default_rng(5)
+    points = frames.ecef_from_geodetic(rng.uniform(-89.0, 89.0, 300), rng.uniform(-180.0, 180.0, 300),
+                                       rng.uniform(-1e4, 5e5, 300))
+    lat, lon, h = frames.geodetic_from_ecef(points)
+    for k in range(len(points)):
+        one = frames.geodetic_from_ecef(points[k])
+        np.testing.assert_allclose(one, (lat[k], lon[k], h[k]), rtol=0, atol=1e-9)
