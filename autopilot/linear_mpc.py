@@ -50,7 +50,8 @@ class LinearMpcController:
                                 max_iter=mpc.max_iter, check_termination=mpc.check_termination,
                                 polishing=mpc.polishing, explicit_shortcut=mpc.explicit_shortcut,
                                 qp_solver=mpc.qp_solver, active_set_tolerance=mpc.active_set_tolerance,
-                                active_set_max_iter=mpc.active_set_max_iter)
+                                active_set_max_iter=mpc.active_set_max_iter,
+                                active_set_feasibility_tol=mpc.active_set_feasibility_tol)
         self.estimators: dict[SubsystemName, SubsystemEstimator] = {}
         self.mpcs: dict[SubsystemName, SubsystemMpc] = {}
         for name in SUBSYSTEMS:

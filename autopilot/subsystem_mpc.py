@@ -24,10 +24,11 @@ How it is solved, and why it is fast:
 - Otherwise the dual active-set method of autopilot/dual_active_set.py solves it, warm-started
   from the previous working set shifted by one step (usually already optimal: one Cholesky
   factorisation of at most N x N), exactly on its active set. If it does not converge in
-  `active_set_max_iter` working-set changes, its final check fails, or it proves the QP
-  infeasible (which a QP infeasible by a measurement quantum is, and OSQP accepts at its eps_abs),
-  OSQP (set up once, polished) solves the same QP and the step's `solver` says "osqp-fallback".
-  `qp_solver="osqp"` uses OSQP every time.
+  `active_set_max_iter` working-set changes or its final check fails, OSQP (set up once,
+  polished) solves the same QP and the step's `solver` says "osqp-fallback". If it proves the QP
+  infeasible, it solves it again with the state bounds beyond step 1 widened by
+  `active_set_feasibility_tol` (1e-6: a QP infeasible by a measurement quantum is feasible to
+  OSQP's eps_abs too); infeasible again, the soft QP runs. `qp_solver="osqp"` uses OSQP every time.
 - A tilt bound of step 1 that no input in the box can meet is moved to what the full input
   reaches (see `_reachable_first_state_rows`): the common case of a quantum-infeasible QP, solved
   exactly instead of by a fallback.
@@ -77,6 +78,11 @@ class SolverSettings:
     divided by the row's norm)."""
     active_set_max_iter: int = 400
     """Working-set changes per solve before the active-set method gives up and OSQP runs."""
+    active_set_feasibility_tol: float = 1e-6
+    """A QP the active-set method proves infeasible is solved again with its state rows beyond step
+    1 and its terminal rows widened by this (rad on tilt rows), as OSQP accepts a violation of its
+    eps_abs; only if that is infeasible too does the soft QP run. (Step 1 is never widened: an
+    unreachable step-1 bound is moved exactly, so the widening cannot ratchet from step to step.)"""
 
     eps_abs: float = 1e-4
     """ADMM tolerance before the polish (the polish makes the answer exact on its active set)."""
@@ -286,6 +292,8 @@ class SubsystemMpc:
         first = A_nom[N:N + self._state_G.shape[0]]
         assert np.allclose(first[:, 1:], 0.0) and np.allclose(A_nom[0], np.eye(N)[0])
         self._first_state_gain = first[:, 0].copy()
+        self._widening = np.ones(A_nom.shape[0])  # which rows the feasibility tolerance widens
+        self._widening[:N + self._state_G.shape[0]] = 0.0
         self._active_set = LeastNormPolytopeQp(A_nom, tolerance=solver.active_set_tolerance,
                                                max_iter=solver.active_set_max_iter)
         self._shift_map = self._working_set_shift()
@@ -446,6 +454,7 @@ class SubsystemMpc:
                                 solver="explicit", detail="; ".join(details))
 
         iterations, solve_time = 0, 0.0
+        nominal_infeasible = False
         if not target.feasible:
             details.append(f"target: {target.reason}")
         elif self.solver.qp_solver == "active-set":
@@ -453,6 +462,17 @@ class SubsystemMpc:
             warm = self._last_working_set
             res_as = self._active_set.solve(lo_c, hi_c, *(warm if warm is not None else (None, None)))
             iterations += res_as.iterations
+            if res_as.status == "infeasible" and self.solver.active_set_feasibility_tol > 0.0:
+                # Infeasible by a rounding or measurement quantum (3.4e-9 rad on a step-2 tilt row
+                # seen through MAVLink) is feasible to OSQP's eps_abs: widen as little as that.
+                widen = self._widening * self.solver.active_set_feasibility_tol
+                res_as = self._active_set.solve(lo_c - widen, hi_c + widen, res_as.active_rows,
+                                                res_as.active_signs)
+                iterations += res_as.iterations
+                if res_as.status == "solved":
+                    details.append(f"nominal QP infeasible by < {self.solver.active_set_feasibility_tol:g}: "
+                                   "state bounds beyond step 1 widened by that")
+                nominal_infeasible = res_as.status == "infeasible"
             solve_time += time.perf_counter() - tic
             if res_as.status == "solved":
                 shifted = self._shift_map[res_as.active_rows]
@@ -461,10 +481,8 @@ class SubsystemMpc:
                 return self._result(target, dx0, res_as.x, "optimal", iterations, solve_time, solver="active-set",
                                     detail="; ".join(details))
             self._last_working_set = None
-            # Infeasible too: a QP infeasible by a rounding or measurement quantum (3.4e-9 rad on a
-            # step-2 tilt row seen through MAVLink) is one OSQP accepts at its eps_abs.
             details.append(f"nominal QP: active set {res_as.status}")
-        if target.feasible:
+        if target.feasible and not nominal_infeasible:
             self._nominal.update(l=lo_c, u=hi_c)
             res, its, t = self._solve(self._nominal, self._last_nominal, self.N, accept=_SOLVED)
             iterations += its

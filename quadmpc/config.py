@@ -113,6 +113,11 @@ class MpcSettings:
     """Bound violation (as a distance in the QP's variables) the active-set solution may have."""
     active_set_max_iter: int = 400
     """Working-set changes per solve before the active-set method gives up and OSQP runs."""
+    active_set_feasibility_tol: float = 1e-6
+    """A QP the active-set method proves infeasible is solved again with the tilt bounds beyond
+    step 1 and the terminal rows widened by this (rad on tilt rows), as OSQP accepts a violation
+    of eps_abs (through MAVLink a plan riding the bound leaves the next QP infeasible by ~1e-9 rad);
+    infeasible again, the soft QP runs. 0: off."""
 
     def validate(self) -> None:
         _require(self.horizon >= 1, "horizon", "must be >= 1", self.horizon)
@@ -137,6 +142,8 @@ class MpcSettings:
         _require(0 < self.active_set_tolerance < 1e-3, "active_set_tolerance", "must be in (0, 1e-3)",
                  self.active_set_tolerance)
         _require(self.active_set_max_iter >= 1, "active_set_max_iter", "must be >= 1", self.active_set_max_iter)
+        _require(0 <= self.active_set_feasibility_tol < 1e-3, "active_set_feasibility_tol",
+                 "must be in [0, 1e-3)", self.active_set_feasibility_tol)
 
 
 @dataclass(frozen=True)

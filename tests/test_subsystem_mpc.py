@@ -117,6 +117,26 @@ def test_a_step_one_tilt_bound_out_of_reach_by_a_quantum_moves_to_the_reachable_
     assert np.max(np.abs(step.predicted_states[2:, c])) <= TILT + tol
 
 
+@pytest.mark.parametrize("omega", [-0.12, -0.16])
+def test_a_qp_infeasible_by_a_quantum_beyond_step_one_is_solved_within_the_feasibility_tolerance(omega):
+    """Full input at steps 0 and 1 leaves the tilt at step 2 1e-9 rad past the bound (step 1 is
+    reachable): the active-set method widens the later state bounds by 1e-6 and keeps the nominal
+    QP, with the plan OSQP finds at its eps; the tilt goes past the bound only by the quantum."""
+    s = SYSTEMS["x"]
+    c = s.spec.constrained_state
+    u = s.spec.input_max if s.B[c, 0] > 0 else s.spec.input_min
+    A2, AB, B = s.A @ s.A, s.A @ s.B[:, 0], s.B[:, 0]
+    beta = (-TILT - 1e-9 - (AB[c] + B[c]) * u - A2[c, 0] * omega) / A2[c, c]
+    x0 = np.array([omega, beta, 0.0, 0.0])
+    assert (s.A @ x0)[c] + B[c] * u > -TILT  # step 1 is reachable
+    step = _mpc("x", explicit_shortcut=False).step(x0, 0.0)
+    assert step.status == "optimal" and step.solver == "active-set" and "widened" in step.detail
+    assert np.min(step.predicted_states[:, c]) == pytest.approx(-TILT - 1e-9, abs=1e-12)
+    by_osqp = _mpc("x", explicit_shortcut=False, qp_solver="osqp").step(x0, 0.0)
+    assert by_osqp.status == "optimal"
+    np.testing.assert_allclose(step.predicted_inputs, by_osqp.predicted_inputs, atol=1e-4)
+
+
 def _clarabel_least_norm(A, lower, upper):
     c = cp.Variable(A.shape[1])
     finite = np.isfinite(lower)
