@@ -54,9 +54,13 @@ def terminal_set_figures(config: Config, out_dir: str | Path) -> list[Path]:
                 for sign in (-1, 1):
                     if c == i:
                         ax.axvline(sign * design.tilt_max, color="tab:red", ls="--",
+                                   label="planned tilt bound" if sign > 0 else None)
+                        ax.axvline(sign * config.mpc.tilt_max_rad, color="tab:red", ls=":",
                                    label="tilt bound" if sign > 0 else None)
                     if c == j:
                         ax.axhline(sign * design.tilt_max, color="tab:red", ls="--",
+                                   label="planned tilt bound" if sign > 0 else None)
+                        ax.axhline(sign * config.mpc.tilt_max_rad, color="tab:red", ls=":",
                                    label="tilt bound" if sign > 0 else None)
             ax.set_xlabel(_label(names[i]))
             ax.set_ylabel(_label(names[j]))
@@ -107,8 +111,10 @@ def subsystem_response_figure(config: Config, out_path: str | Path, tracking: bo
         shown = c if c is not None else 0
         ax.plot(t, xs[:, shown], color="tab:green", label=s.spec.state_names[shown])
         if c is not None:
-            ax.axhline(mpc.design.tilt_max, color="tab:red", ls="--", label="bound")
+            ax.axhline(mpc.design.tilt_max, color="tab:red", ls="--", label="planned bound")
             ax.axhline(-mpc.design.tilt_max, color="tab:red", ls="--")
+            ax.axhline(config.mpc.tilt_max_rad, color="tab:red", ls=":", label="bound")
+            ax.axhline(-config.mpc.tilt_max_rad, color="tab:red", ls=":")
         ax.set_ylabel(_label(s.spec.state_names[shown]))
         ax.legend(fontsize=8)
         ax = axes[2, col]
