@@ -42,12 +42,19 @@ def actuator_controls_message(time_usec: int, rotor_command: FloatArray, armed: 
 
     All zeros and mode 0 while disarmed, as PX4 sends.
     """
-    controls = np.zeros(N_CONTROLS)
     if armed:
-        controls[:N_ROTORS] = np.clip(np.asarray(rotor_command, dtype=float) / ACTUATOR_FULL_SCALE, 0.0, 1.0)
+        # Python floats: every state is answered, and numpy on four numbers costs more than this.
+        rotors = rotor_command.tolist() if isinstance(rotor_command, np.ndarray) else [float(r) for r in rotor_command]
+        controls = [min(max(r / ACTUATOR_FULL_SCALE, 0.0), 1.0) for r in rotors[:N_ROTORS]]
+        controls += _ZERO_CONTROLS[len(controls):]
+    else:
+        controls = list(_ZERO_CONTROLS)
     return mavlink2.MAVLink_hil_actuator_controls_message(
-        time_usec=int(time_usec), controls=[float(c) for c in controls], mode=ARMED_MODE if armed else 0,
+        time_usec=int(time_usec), controls=controls, mode=ARMED_MODE if armed else 0,
         flags=LOCKSTEP_FLAG if lockstep else 0)
+
+
+_ZERO_CONTROLS = [0.0] * N_CONTROLS
 
 
 def autopilot_heartbeat(armed: bool) -> MAVLinkMessage:

@@ -13,9 +13,11 @@ Only the socket and the MAVLink framing live here; what a message means belongs 
 from __future__ import annotations
 
 import errno
+import gc
 import os
 import select
 import socket
+import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any, Final
@@ -219,6 +221,24 @@ class UdpMavlinkEndpoint:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+GIL_SWITCH_INTERVAL_S: Final = 2e-4
+"""How long another thread may hold the GIL before a waking link loop gets it (Python's default: 5 ms)."""
+
+
+def prepare_for_real_time() -> None:
+    """Process settings for a link loop that must answer within a millisecond; call once, after setup.
+
+    - Everything allocated so far (imports, the controller's matrices) moves out of the collector's
+      reach (gc.freeze): a full collection over the ~60,000 objects of numpy, scipy and pymavlink
+      took 30-40 ms here, long enough to miss a state period.
+    - Threads beside the loop (Zenoh's telemetry sender, the ground-control links) hold the GIL for
+      at most GIL_SWITCH_INTERVAL_S when the loop wakes up with a datagram, not Python's 5 ms.
+    """
+    gc.collect()
+    gc.freeze()
+    sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:

@@ -34,7 +34,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from quadmpc.config import Config
-from quadmpc.mavlink_transport import Address, SITL_COMPONENT_ID, UdpMavlinkEndpoint, mavlink2
+from quadmpc.mavlink_transport import Address, SITL_COMPONENT_ID, UdpMavlinkEndpoint, mavlink2, prepare_for_real_time
 from quadmpc.scenarios import make_scenario
 from quadmpc.vehicle import N_ROTORS, N_STATES, FloatArray
 from sitl.hil_link import ActuatorCommand, actuator_command_from_message, hil_state_message, simulator_heartbeat
@@ -245,6 +245,8 @@ class SitlService:
         self.control_period_us = int(round(config.autopilot.sample_time_s * 1e6))
         self.pending_control: int | None = None
         """Realtime: the control instant whose answer has not arrived yet."""
+        self.pending_truth: tuple[int, FloatArray, FloatArray, bool] | None = None
+        """The last recorded row's truth sample, not yet published (see _record_row)."""
 
     def _wait(self, timeout_s: float) -> None:
         """Block on the socket up to timeout_s; the one place a stop signal interrupts."""
@@ -341,21 +343,28 @@ class SitlService:
             self.next_progress_wall = now + 0.5
 
     def _record_row(self, latency_s: float) -> None:
+        truth, held = self.sim.plant.state.copy(), self.sim.held_command.copy()
         self.record.time_usec.append(self.sim.time_usec)
-        self.record.truth.append(self.sim.plant.state.copy())
-        self.record.rotor_command.append(self.sim.held_command.copy())
+        self.record.truth.append(truth)
+        self.record.rotor_command.append(held)
         self.record.answer_latency_s.append(latency_s)
         if self.telemetry is not None:
-            self._publish_truth()
+            # Published after the next state has left (publish_pending_truth), so that encoding the
+            # sample overlaps the autopilot's work instead of delaying the next state.
+            self.pending_truth = (self.sim.time_usec, truth, held, self.sim.motors_running)
 
-    def _publish_truth(self) -> None:
+    def publish_pending_truth(self) -> None:
+        if self.pending_truth is not None and self.telemetry is not None:
+            self._publish_truth(*self.pending_truth)
+        self.pending_truth = None
+
+    def _publish_truth(self, t_us: int, state: FloatArray, held: FloatArray, motors_running: bool) -> None:
         """Telemetry (quadmpc.telemetry schema); the publisher never blocks and never raises on a payload."""
-        sim, t_us = self.sim, self.sim.time_usec
+        sim = self.sim
         params, bias = self.config.vehicle, self.config.disturbance.rotor_bias
-        applied = np.clip(sim.held_command + bias, params.rotor_min, params.rotor_max) if sim.motors_running \
-            else np.zeros(N_ROTORS)
+        applied = np.clip(held + bias, params.rotor_min, params.rotor_max) if motors_running else np.zeros(N_ROTORS)
         try:
-            self.telemetry.publish("truth", {"time_usec": t_us, "t_s": t_us * 1e-6, "state": sim.plant.state,
+            self.telemetry.publish("truth", {"time_usec": t_us, "t_s": t_us * 1e-6, "state": state,
                                              "rotor_applied": applied})
             now = time.monotonic()
             if now >= self.next_status_wall:
@@ -418,6 +427,7 @@ class SitlService:
         if self.peer is not None:
             self.link.send_frame(frame, self.peer)
             self.counters.states_sent += 1
+        self.publish_pending_truth()
 
     def run_lockstep(self) -> None:
         while self.sim.time_usec < self.end_usec:
@@ -524,6 +534,7 @@ def run_sitl(config: Config, options: SitlOptions, out: TextIO = sys.stdout, err
           file=out, flush=True)
 
     previous = {s: signal.signal(s, service.stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    prepare_for_real_time()
     code = 0
     started = time.monotonic()
     try:
@@ -544,6 +555,7 @@ def run_sitl(config: Config, options: SitlOptions, out: TextIO = sys.stdout, err
         service.log(f"stopped by {exc} at t = {service.sim.time_usec * 1e-6:.2f} s")
         code = 128 + exc.signum
     finally:
+        service.publish_pending_truth()
         for s, handler in previous.items():
             signal.signal(s, handler)
         counters = service.all_counters()

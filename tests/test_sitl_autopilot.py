@@ -295,7 +295,9 @@ def test_lost_actuator_messages_are_recovered_by_the_resend(tmp_path: Path) -> N
 def test_killed_autopilot_stops_the_motors_and_a_new_one_flies_again(tmp_path: Path) -> None:
     config = write_config(tmp_path, "[sitl]\nesc_timeout_s = 0.3\nresend_timeout_s = 0.02\n")
     s_rec, a2_rec = tmp_path / "sitl.npz", tmp_path / "autopilot2.npz"
-    common = ["--config", config, "--scenario", "step", "--controller", "offset-free", "--duration", "8"]
+    # Long enough in simulated time that the first autopilot is surely killed mid-flight however fast
+    # lockstep runs (100x real time would fly 8 s in the 0.3 s before the kill).
+    common = ["--config", config, "--scenario", "step", "--controller", "offset-free", "--duration", "60"]
     sitl, port, sitl_err = start_sitl(tmp_path, *common, "--record", str(s_rec))
     first = second = None
     try:
@@ -304,7 +306,7 @@ def test_killed_autopilot_stops_the_motors_and_a_new_one_flies_again(tmp_path: P
         deadline = time.monotonic() + 30
         while "autopilot at" not in sitl_err.read_text() and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(0.4)
+        time.sleep(0.3)
         first.kill()  # no goodbye: as a crash
         first.wait()
         deadline = time.monotonic() + 10
@@ -320,10 +322,10 @@ def test_killed_autopilot_stops_the_motors_and_a_new_one_flies_again(tmp_path: P
             if proc is not None:
                 stop(proc)
     c = counters(s_rec)
-    assert c["esc_timeouts"] == 1 and c["autopilot_changes"] == 1 and c["answers"] == 400
+    assert c["esc_timeouts"] == 1 and c["autopilot_changes"] == 1 and c["answers"] == 3000
     with np.load(a2_rec) as a2, np.load(s_rec) as s:
         restart_us = int(a2["time_usec"][0])
-        assert 0 < restart_us < 8_000_000  # it took over mid-flight, at the simulator's time
+        assert 0 < restart_us < 60_000_000  # it took over mid-flight, at the simulator's time
         final = s["truth"][-1]
     # ... and flew the step to its target (2 m in x, y, z) by the end.
     np.testing.assert_allclose(final[9:12], [2.0, 2.0, 2.0], atol=0.15)
