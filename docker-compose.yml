@@ -45,9 +45,17 @@ services:
     depends_on:
       - zenoh
       - sitl
+    # The scenario is shown to ground stations as PX4's AUTO.MISSION (armed, every telemetry
+    # stream, the path as the mission); their commands are refused until one takes over with Hold.
+    # The links bind all of the container's addresses (published below on the host's loopback
+    # only) and send to QGroundControl and MAVSDK on the host (host.docker.internal, also set in
+    # compose.toml).
     command: ["quadmpc", "autopilot", "--scenario", "mpc-path", "--clock", "lockstep",
               "--config", "/etc/quadmpc/compose.toml",
               "--sim-host", "sitl", "--sim-port", "4560",
+              "--gcs-host", "host.docker.internal", "--gcs-port", "14550",
+              "--api-host", "host.docker.internal", "--api-port", "14540",
+              "--gcs-bind-host", "0.0.0.0", "--gcs-bind-port", "18570", "--api-bind-port", "14580",
               "--zenoh-mode", "client", "--zenoh-connect", "tcp/zenoh:7447"]
     ports:
       # The vehicle's own ends of the ground-control and API links, at PX4 SITL's port numbers

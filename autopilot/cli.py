@@ -17,13 +17,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-port", type=int, metavar="PORT", help="simulator UDP port (default 4560)")
     parser.add_argument("--no-telemetry", action="store_true", help="do not publish telemetry on Zenoh")
     parser.add_argument("--record", metavar="PATH", help="write every control step (.npz) at exit")
-    gcs = parser.add_argument_group("ground-control links (without --scenario)")
+    gcs = parser.add_argument_group(
+        "ground-control links", "without --scenario the ground station flies the vehicle; with --scenario it"
+        " watches (AUTO.MISSION, commands refused) until it takes over with Hold")
     gcs.add_argument("--gcs-host", metavar="ADDR", help="ground station address (default 127.0.0.1)")
     gcs.add_argument("--gcs-port", type=int, metavar="PORT",
                      help="ground station UDP port the vehicle sends to (default 14550; 0: only answer who speaks)")
     gcs.add_argument("--api-host", metavar="ADDR", help="API client address (default 127.0.0.1)")
     gcs.add_argument("--api-port", type=int, metavar="PORT",
                      help="API client (MAVSDK) UDP port the vehicle sends to (default 14540; 0: only answer who speaks)")
+    gcs.add_argument("--gcs-bind-host", default="127.0.0.1", metavar="ADDR",
+                     help="local address both links bind (default 127.0.0.1; 0.0.0.0 in a container)")
     gcs.add_argument("--gcs-bind-port", type=int, default=0, metavar="PORT",
                      help="local UDP port of the ground-control link (default: a free one)")
     gcs.add_argument("--api-bind-port", type=int, default=0, metavar="PORT",
@@ -52,6 +56,7 @@ def gcs_options_from_args(args: argparse.Namespace, config):  # noqa: ANN001, AN
     link = config.link
     options = GcsLinkOptions(gcs_target=target(args.gcs_host, args.gcs_port, link.gcs_host, link.gcs_port),
                              api_target=target(args.api_host, args.api_port, link.api_host, link.api_port),
+                             bind_host=args.gcs_bind_host,
                              gcs_bind_port=args.gcs_bind_port, api_bind_port=args.api_bind_port)
     changes = {}
     if args.gcs_loss_action is not None:

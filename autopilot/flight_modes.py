@@ -17,6 +17,14 @@ QGroundControl and MAVSDK drive it as a PX4 vehicle:
 * OFFBOARD follows position setpoints, and holds when they stop;
 * POSCTL (Position) holds: there are no sticks here.
 
+A scripted scenario (`quadmpc autopilot --scenario`, `quadmpc fly`) is shown to ground stations
+as AUTO.MISSION, armed (`fly_scenario`): the scenario's own reference is flown and the modes only
+watch the state, so `update` returns None then. The ground station may take over as a safety
+pilot would, with Hold (AUTO.LOITER, or Position): `take_over` ends the scenario and holds where
+the vehicle is; from then on it is an ordinary ground-control session. The scenarios' world has
+no ground (`groundless`): the vehicle is never "on the ground" there, and land and return to
+launch are refused (there is nothing to land on), including as failsafe actions (they hold).
+
 All positions are course-frame ENU metres relative to home (the course origin), z up; yaw is the
 course yaw in rad. References move toward their goal at bounded speeds, so the linear MPCs stay
 near their linearisation even for long moves.
@@ -180,6 +188,8 @@ class FlightModes:
     settings: GcsSettings = field(default_factory=GcsSettings)
     ground_z_m: float = 0.0
     """The height of the ground (and of home) in the course frame."""
+    groundless: bool = False
+    """The course's scenario world: no ground plane, so no landing (see the module docstring)."""
 
     def __post_init__(self) -> None:
         self.armed = False
@@ -204,6 +214,8 @@ class FlightModes:
         self._offboard_setpoint: _Goal | None = None
         self._offboard_stamp = -math.inf
         self._takeoff_alt_m = self.settings.takeoff_alt_m
+        self.scenario: str | None = None
+        """The scripted scenario being flown (None: the modes decide the reference)."""
 
     # ---------------------------------------------------------------- what the link reads
     @property
@@ -216,7 +228,9 @@ class FlightModes:
 
     @property
     def on_ground(self) -> bool:
-        """Low and slow: resting on the ground (or about to)."""
+        """Low and slow: resting on the ground (or about to); never in a world without ground."""
+        if self.groundless:
+            return False
         height = self.state[POS][2] - self.ground_z_m
         return bool(height < self.settings.landed_alt_m and abs(self.state[VEL][2]) < self.settings.landed_speed_m_s)
 
@@ -245,7 +259,8 @@ class FlightModes:
 
     # ---------------------------------------------------------------- the control loop's call
     def update(self, t_s: float, state: FloatArray, healthy: bool = True) -> Reference | None:
-        """Advance the mode logic to t_s with the latest state; the reference to fly, None if disarmed."""
+        """Advance the mode logic to t_s with the latest state; the reference to fly, None if disarmed
+        or while a scripted scenario flies its own reference."""
         dt = 0.0 if math.isnan(self.t_s) else max(0.0, t_s - self.t_s)
         self.t_s = float(t_s)
         state = np.asarray(state, dtype=float)
@@ -254,6 +269,8 @@ class FlightModes:
             self.healthy = bool(healthy)
         else:
             self.healthy = False
+        if self.scenario is not None:
+            return None
         if not self.armed:
             self._reference = None
             return None
@@ -265,6 +282,33 @@ class FlightModes:
             return None
         assert self._reference is not None
         return Reference(position_m=self._reference[:3].copy(), yaw_rad=float(self._reference[3]))
+
+    # ---------------------------------------------------------------- scripted scenarios
+    def fly_scenario(self, name: str) -> None:
+        """A scripted scenario flies (armed, shown as AUTO.MISSION) in a world without ground."""
+        self.scenario = name
+        self.groundless = True
+        self.armed = True
+        self.mode = FlightMode.MISSION
+        self._phase = ""
+        self._event(6, f"Flying scenario {name}"[:50])
+
+    def scenario_refusal(self) -> Outcome:
+        """The answer to a command that would take control while the scenario flies."""
+        return Outcome("temporarily_rejected", f"Flying scenario {self.scenario}: Hold takes over"[:50])
+
+    def take_over(self, mode: FlightMode = FlightMode.HOLD) -> Outcome:
+        """End the scenario: hold where the vehicle is (HOLD or POSCTL); the modes decide from now on."""
+        if self.scenario is None:
+            return self.set_mode(mode)
+        if mode not in (FlightMode.HOLD, FlightMode.POSCTL):
+            return self.scenario_refusal()
+        name, self.scenario = self.scenario, None
+        self._set_mode(mode)
+        self._hold_here()
+        x, y, z = self.state[POS]
+        self._event(4, f"Scenario {name} ended by GCS: hold {x:.1f},{y:.1f},{z:.1f}"[:50])
+        return ACCEPTED
 
     # ---------------------------------------------------------------- commands
     def arm(self, force: bool = False) -> Outcome:
@@ -304,6 +348,8 @@ class FlightModes:
         return ACCEPTED
 
     def land(self) -> Outcome:
+        if self.groundless:
+            return Outcome("denied", "Land denied: no ground in the scenario world")
         if not self.armed:
             return Outcome("temporarily_rejected", "Land denied: disarmed")
         self._set_mode(FlightMode.LAND)
@@ -311,6 +357,8 @@ class FlightModes:
         return ACCEPTED
 
     def return_to_launch(self) -> Outcome:
+        if self.groundless:
+            return Outcome("denied", "Return denied: no ground in the scenario world")
         if not self.armed:
             return Outcome("temporarily_rejected", "Return denied: disarmed")
         self._set_mode(FlightMode.RETURN)
@@ -389,7 +437,7 @@ class FlightModes:
         self.mission = list(steps)
         self.mission_index = 0
         self.mission_complete = False
-        if self.mode == FlightMode.MISSION:
+        if self.mode == FlightMode.MISSION and self.scenario is None:
             self._set_mode(FlightMode.HOLD)
             if self.armed:
                 self._hold_here()
@@ -432,12 +480,19 @@ class FlightModes:
         return ACCEPTED
 
     def failsafe(self, action: Literal["hold", "land", "return"], why: str) -> None:
-        """A failsafe fires (GCS loss): act only when armed and flying."""
+        """A failsafe fires (GCS loss): act only when armed and flying, and not during a scripted
+        scenario (a ground station that only watched it may go away); land and return hold where
+        there is no ground."""
+        if self.scenario is not None:
+            self._event(4, f"{why}: scenario {self.scenario} goes on"[:50])
+            return
         self.failsafe_active = True
         self._event(2, f"Failsafe: {why}, {action}")
         if not self.armed or self.on_ground and self.mode != FlightMode.TAKEOFF:
             return
-        if action == "land":
+        if self.groundless and action in ("land", "return"):
+            self.hold()
+        elif action == "land":
             self.land()
         elif action == "return":
             self.return_to_launch()

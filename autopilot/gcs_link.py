@@ -19,6 +19,20 @@ sensor-health and pre-arm bits; ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NE
 VFR_HUD, EXTENDED_SYS_STATE, HOME_POSITION, MISSION_CURRENT at rates a ground station may change
 (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM); AUTOPILOT_VERSION on request; STATUSTEXT for events.
 Every command addressed to this vehicle's autopilot is answered with one COMMAND_ACK.
+
+Scripted scenarios (`quadmpc autopilot --scenario`, `quadmpc fly`): the same links run with the
+vehicle as an observer's view of the flight. The heartbeat says armed, AUTO.MISSION (PX4 main 4,
+sub 4: a scripted flight is a mission the vehicle flies by itself); every telemetry stream,
+parameters (readable), AUTOPILOT_VERSION and HOME_POSITION are served, and the mission download
+gives the scenario's path (`scenario_mission`), with MISSION_CURRENT following its reference.
+Commands that would take control (arm, disarm, takeoff, land, return, goto, mission start or
+current item, mode changes other than Hold, a mission upload or clear, a PARAM_SET of anything
+the controller is built from) are answered MAV_RESULT_TEMPORARILY_REJECTED (a mission: MISSION_ACK
+DENIED; a parameter: its old value) with a STATUSTEXT "Flying scenario NAME: Hold takes over".
+Hold (DO_SET_MODE or SET_MODE to AUTO.LOITER or Position, or NAV_LOITER_UNLIM) is the safety
+pilot's takeover and is accepted: the scenario ends, the vehicle holds where it is (STATUSTEXT,
+the heartbeat's mode, the autopilot's log), and from then on the links are an ordinary
+ground-control session, in a world without ground (land and return are refused there).
 """
 
 from __future__ import annotations
@@ -38,7 +52,7 @@ import numpy as np
 from autopilot.failsafe import Failsafes
 from autopilot.flight_modes import FlightMode, FlightModes, LandedState, Outcome, mode_from_custom_mode, takeoff_altitude_above_home
 from quadmpc.config import GcsSettings
-from autopilot.mission import MissionProtocol, mpc_path_mission
+from autopilot.mission import MissionItem, MissionProtocol, mpc_path_mission
 from autopilot.parameters import ControllerRebuilder, ParameterTable
 from autopilot.signing import SigningKey, enable_signing
 from quadmpc.config import Config
@@ -52,7 +66,7 @@ from quadmpc.frames import (
     ned_from_enu,
 )
 from quadmpc.mavlink_transport import AUTOPILOT_COMPONENT_ID, Address, UdpMavlinkEndpoint, mavlink2
-from quadmpc.scenarios import Reference
+from quadmpc.scenarios import Reference, Scenario, make_scenario
 from quadmpc.vehicle import N_STATES, OMEGA, POS, THETA, VEL, FloatArray
 
 m = mavlink2
@@ -98,6 +112,11 @@ MIN_INTERVAL_S: Final = 0.01
 MAX_PEERS: Final = 8
 PEER_TIMEOUT_S: Final = 10.0
 """A peer that spoke within this long also gets telemetry (besides the link's configured target)."""
+TAKING_CONTROL: Final = frozenset({
+    m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_CMD_NAV_TAKEOFF, m.MAV_CMD_NAV_LAND, m.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    m.MAV_CMD_DO_REPOSITION, m.MAV_CMD_MISSION_START, m.MAV_CMD_DO_SET_MISSION_CURRENT,
+})
+"""Commands refused while a scripted scenario flies (DO_SET_MODE and NAV_LOITER_UNLIM: Hold takes over)."""
 POSITION_TYPE_MASK_IGNORE: Final = (m.POSITION_TARGET_TYPEMASK_X_IGNORE | m.POSITION_TARGET_TYPEMASK_Y_IGNORE
                                     | m.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 
@@ -200,6 +219,39 @@ def course_yaw_from_ned_yaw(yaw_ned_rad: float) -> float:
     return float(course_attitude_from_ned_euler([0.0, 0.0, yaw_ned_rad])[2])
 
 
+def _waypoint(seq: int, position_m: FloatArray, home: HomePosition, yaw_deg: float = math.nan) -> MissionItem:
+    lat, lon, _ = geodetic_from_local_enu(np.asarray(position_m, dtype=float), home)
+    return MissionItem(seq, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0,
+                       yaw_deg, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), float(position_m[2]))
+
+
+def scenario_mission(scenario: Scenario, home: HomePosition) -> list[MissionItem]:
+    """What a ground station downloads as the mission while `scenario` flies: the "MPC" path as one
+    waypoint per vertex at the height its reference has when it heads there (no takeoff or land:
+    the scenario does neither); any other scenario as one waypoint at its set point, with its yaw
+    (MAVLink: degrees clockwise from north)."""
+    path = scenario.path
+    if path is not None:
+        switch = path.switch_times_s
+        items = []
+        for k, (x, y) in enumerate(path.vertices_m):
+            t = float(switch[k - 1]) if k > 0 else 0.0
+            items.append(_waypoint(k, np.array([x, y, path.reference(t).position_m[2]]), home))
+        return items
+    target = scenario.reference(0.0)
+    yaw_deg = math.degrees(math.pi / 2 - target.yaw_rad) % 360.0
+    return [_waypoint(0, target.position_m, home, yaw_deg)]
+
+
+def scenario_mission_seq(scenario: Scenario, t_s: float) -> int:
+    """The item of `scenario_mission` the scenario's reference heads to at t_s (s of scenario time)."""
+    path = scenario.path
+    if path is None:
+        return 0
+    segment = int(np.searchsorted(path.switch_times_s, t_s, side="right")) - 1
+    return min(max(segment, 0), len(path.vertices_m) - 2) + 1
+
+
 # ------------------------------------------------------------------------------------------------
 # The seam with the control loop
 # ------------------------------------------------------------------------------------------------
@@ -272,6 +324,9 @@ class GcsCounters:
     """Messages addressed to another system or component (not answered)."""
     handler_errors: int = 0
     """Messages whose handling raised (a bug, logged once each): never a crash of the link."""
+    scenario_refusals: int = 0
+    """Commands, parameter changes and mission uploads refused because a scripted scenario flies."""
+    scenario_takeovers: int = 0
 
 
 @dataclass
@@ -302,7 +357,10 @@ class GroundControl:
     def __init__(self, config: Config, settings: GcsSettings | None = None,
                  options: GcsLinkOptions | None = None, controller_name: str | None = None,
                  controller_factory: Callable[[str, Config], Any] | None = None,
-                 signing_key: SigningKey | None = None, err: TextIO = sys.stderr) -> None:
+                 signing_key: SigningKey | None = None, err: TextIO = sys.stderr,
+                 scenario: str | None = None, target: tuple[float, float, float, float] | None = None) -> None:
+        """`scenario` (with its `target`): the vehicle flies that scripted scenario and these links
+        are an observer's until a ground station takes over with Hold (module docstring)."""
         self.settings = settings or GcsSettings()
         self.settings.validate()
         self.options = options or GcsLinkOptions()
@@ -315,7 +373,10 @@ class GroundControl:
         self.controller_name = name
         self.modes = FlightModes(self.settings)
         self.missions = MissionProtocol(self.system_id, AUTOPILOT_COMPONENT_ID, self.home)
-        if self.settings.preload_mpc_path:
+        self.scenario: Scenario | None = None if scenario is None else make_scenario(scenario, target)
+        if self.scenario is not None:
+            self.missions.store(scenario_mission(self.scenario, self.home))
+        elif self.settings.preload_mpc_path:
             self.missions.store(mpc_path_mission(self.home))
         self.failsafes = Failsafes(self.settings.gcs_loss_timeout_s, self.settings.sim_loss_timeout_s)
         self.counters = GcsCounters()
@@ -333,6 +394,8 @@ class GroundControl:
         self._ready_controller: tuple[Any, str] | None = None
         self._pending_ticket = 0
         self._sync_mission()
+        if self.scenario is not None:
+            self.modes.fly_scenario(self.scenario.name)
         self.snapshot: VehicleSnapshot | None = None
         self._started = time.monotonic()
         self._stop = threading.Event()
@@ -449,6 +512,8 @@ class GroundControl:
             with self.lock:
                 seq, total = self.modes.current_mission_seq, len(self.missions.items)
                 state = MISSION_STATES[self.modes.mission_state]
+                if self.modes.scenario is not None and self.scenario is not None and snap is not None:
+                    seq = scenario_mission_seq(self.scenario, snap.time_usec * 1e-6)
                 if state == m.MISSION_STATE_COMPLETE:
                     seq = total  # one past the last item once it is done (MAVSDK's "finished")
             return m.MAVLink_mission_current_message(seq, total, state, 0)
@@ -569,6 +634,19 @@ class GroundControl:
         elif kind.startswith("MISSION_"):
             if target_component not in (None, 0, AUTOPILOT_COMPONENT_ID):
                 return
+            mission_type = int(getattr(message, "mission_type", m.MAV_MISSION_TYPE_MISSION))
+            with self.lock:
+                flying_scenario = self.modes.scenario is not None
+            if (flying_scenario and kind in ("MISSION_COUNT", "MISSION_CLEAR_ALL")
+                    and mission_type in (m.MAV_MISSION_TYPE_MISSION, m.MAV_MISSION_TYPE_ALL)):
+                # The scenario's mission is the flight itself: not replaced under it.
+                self.counters.scenario_refusals += 1
+                with self.lock:
+                    reason = self.modes.scenario_refusal().reason
+                self._send(link, statustext_message(m.MAV_SEVERITY_WARNING, reason), sender)
+                self._send(link, m.MAVLink_mission_ack_message(message.get_srcSystem(), message.get_srcComponent(),
+                                                               m.MAV_MISSION_DENIED, mission_type), sender)
+                return
             with self.lock:
                 out = self.missions.handle(message, sender, now)
                 self._sync_mission()
@@ -597,9 +675,26 @@ class GroundControl:
         mode = mode_from_custom_mode(custom_mode)
         if mode is None:
             return Outcome("denied", f"Mode {(custom_mode >> 16) & 0xFF}.{custom_mode >> 24} not flown (no sticks)")
+        if self.modes.scenario is not None and mode != self.modes.mode:
+            if mode in (FlightMode.HOLD, FlightMode.POSCTL):
+                return self._take_over(mode, f"mode {mode.name}")
+            self.counters.scenario_refusals += 1
+            return self.modes.scenario_refusal()
         outcome = self.modes.set_mode(mode)
         if outcome.accepted:
             self.counters.mode_changes += 1
+        return outcome
+
+    def _take_over(self, mode: FlightMode, how: str) -> Outcome:
+        """Under the lock: a ground station ends the scripted scenario (Hold)."""
+        name = self.modes.scenario
+        outcome = self.modes.take_over(mode)
+        if outcome.accepted:
+            self.counters.scenario_takeovers += 1
+            self.counters.mode_changes += 1
+            x, y, z = self.modes.position_m
+            print(f"autopilot: scenario {name} ended by a ground station ({how}): {mode.name.lower()} at "
+                  f"x {x:.2f} y {y:.2f} z {z:.2f} m", file=self.err, flush=True)
         return outcome
 
     def _on_position_target(self, message: Any) -> None:
@@ -661,6 +756,15 @@ class GroundControl:
             frame = -1
         if any(math.isinf(v) for v in (*p, z)) or (not is_int and any(math.isinf(v) for v in (x, y))):
             return Outcome("denied", f"Command {command} denied: infinite parameter")
+        if command in TAKING_CONTROL:
+            with self.lock:
+                if self.modes.scenario is not None:
+                    self.counters.scenario_refusals += 1
+                    return self.modes.scenario_refusal()
+        if command == m.MAV_CMD_NAV_LOITER_UNLIM:
+            with self.lock:
+                if self.modes.scenario is not None:
+                    return self._take_over(FlightMode.HOLD, "NAV_LOITER_UNLIM")
         if command == m.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return Outcome("denied", "Arm/disarm: param1 must be 0 or 1")
@@ -804,10 +908,24 @@ class GroundControl:
             self._param_set(link, _param_name(message.param_id), float(message.param_value), sender, now)
 
     def _param_set(self, link: _Link, name: str, value: float, sender: Address, now: float) -> None:
-        with self.lock:
-            before = (self.params.config, self.params.settings)
-            outcome = self.params.set(name, value)
         count = len(self.params)
+        with self.lock:
+            index = self.params.index_of(name)
+            if self.modes.scenario is not None and index is not None and self.params.specs[index].effect != "gcs":
+                # The controller flying the scenario is not rebuilt under it: the old value, then why.
+                self.counters.params_refused += 1
+                self.counters.scenario_refusals += 1
+                old = self.params.value_at(index)
+                reason = self.modes.scenario_refusal().reason
+                refused = True
+            else:
+                refused = False
+                before = (self.params.config, self.params.settings)
+                outcome = self.params.set(name, value)
+        if refused:
+            self._send(link, param_value_message(name, old, count, index), sender)
+            self._send(link, statustext_message(m.MAV_SEVERITY_WARNING, reason), sender)
+            return
         if not outcome.accepted:
             self.counters.params_refused += 1
             # The protocol's answer first (the old value), then why.

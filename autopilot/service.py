@@ -193,8 +193,7 @@ class AutopilotRecord:
 @dataclass(frozen=True)
 class AutopilotOptions:
     scenario: str | None = None
-    """Arm and fly this scenario's reference; None: wait disarmed for a ground station (the
-    ground-control and API links of autopilot/gcs_link.py run then)."""
+    """Arm and fly this scenario's reference; None: wait disarmed for a ground station."""
     target: tuple[float, float, float, float] | None = None
     lockstep: bool = True
     sim_host: str = "127.0.0.1"
@@ -205,7 +204,7 @@ class AutopilotOptions:
     telemetry: bool = True
     """Publish control, estimate, reference, prediction and status on Zenoh when available."""
     gcs_links: bool = True
-    """Without a scenario: serve ground stations (False: wait disarmed with no links at all)."""
+    """Serve ground stations (with a scenario: as observers until Hold takes over); False: no links."""
     gcs: Any = None
     """autopilot.gcs_link.GcsLinkOptions (None: the defaults, UDP 14550 and 14540 on loopback)."""
     gcs_settings: Any = None
@@ -406,8 +405,9 @@ class AutopilotService:
 
 
 def _open_ground_control(config: Config, controller_name: str, options: AutopilotOptions, err: TextIO) -> Any:
-    """The ground-control and API links (a session without a scenario), started; else None."""
-    if options.scenario is not None or not options.gcs_links:
+    """The ground-control and API links, started (with a scenario: an observer's until Hold takes
+    over, see autopilot/gcs_link.py); None with gcs_links off."""
+    if not options.gcs_links:
         return None
     from autopilot.gcs_link import GcsLinkOptions, GroundControl
     from autopilot.signing import load_signing_key
@@ -415,12 +415,13 @@ def _open_ground_control(config: Config, controller_name: str, options: Autopilo
     settings = options.gcs_settings or config.gcs
     key = load_signing_key(settings.signing_key_file, settings.signing_key_env)
     gc = GroundControl(config, settings, options.gcs or GcsLinkOptions(), controller_name=controller_name,
-                       signing_key=key, err=err)
+                       signing_key=key, err=err, scenario=options.scenario, target=options.target)
     gc.start()
     links = ", ".join(f"{link.name} udp:{link.endpoint.address[0]}:{link.endpoint.address[1]}"
                       f" -> {'udp:%s:%d' % link.target if link.target else 'whoever speaks'}" for link in gc.links)
     signing = f", signing on (key {key.fingerprint} from {key.source})" if key is not None else ""
-    print(f"autopilot: ground-control links {links}{signing}", file=err, flush=True)
+    role = f"; flying scenario {options.scenario} (AUTO.MISSION): Hold takes over" if options.scenario else ""
+    print(f"autopilot: ground-control links {links}{signing}{role}", file=err, flush=True)
     return gc
 
 

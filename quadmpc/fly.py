@@ -52,6 +52,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work-dir", metavar="DIR",
                         help="where the parts' records and logs go (default: --out, else a temporary folder)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
+    gcs = parser.add_argument_group("ground stations", "the flight is shown on MAVLink as AUTO.MISSION;"
+                                    " commands are refused, Hold takes over (the scenario ends)")
+    gcs.add_argument("--gcs-host", metavar="ADDR", help="ground station address (default 127.0.0.1)")
+    gcs.add_argument("--gcs-port", type=int, metavar="PORT", help="ground station UDP port (default 14550)")
+    gcs.add_argument("--api-host", metavar="ADDR", help="API client address (default 127.0.0.1)")
+    gcs.add_argument("--api-port", type=int, metavar="PORT", help="API client (MAVSDK) UDP port (default 14540)")
+    gcs.add_argument("--no-gcs", action="store_true", help="no ground-control or API link")
+
+
+def _gcs_argv(args: argparse.Namespace, config: Any) -> tuple[list[str], dict[str, str]]:
+    """The autopilot's ground-control options and where they point. The vehicle's own ends are free
+    local ports chosen here (so this launcher can say where they are); it only sends to 14550/14540."""
+    from quadmpc.mavlink_transport import free_udp_port
+
+    if args.no_gcs:
+        return ["--no-gcs"], {}
+    argv, where = [], {}
+    for name, host, port, default_host, default_port in (
+            ("gcs", args.gcs_host, args.gcs_port, config.link.gcs_host, config.link.gcs_port),
+            ("api", args.api_host, args.api_port, config.link.api_host, config.link.api_port)):
+        host, port = host or default_host, default_port if port is None else port
+        bind = free_udp_port()
+        argv += [f"--{name}-host", host, f"--{name}-port", str(port), f"--{name}-bind-port", str(bind)]
+        where[name] = f"udp:127.0.0.1:{bind} -> " + (f"udp:{host}:{port}" if port else "whoever speaks")
+    return argv, where
 
 
 # -- the record ---------------------------------------------------------------------------------
@@ -262,6 +287,12 @@ def _fly(args: argparse.Namespace, config: Any, launcher: Launcher, stop: dict[s
         gs = launcher.start("ground_station", "ground_station",
                             [*gs_argv, "--log", log_path,
                              *(["--vehicle", str(args.vehicle)] if args.vehicle is not None else [])])
+    gcs_argv, info_gcs = _gcs_argv(args, config)
+    if info_gcs:
+        info["mavlink"] = info_gcs
+        print(f"fly: MAVLink ground-control link {info_gcs['gcs']} (QGroundControl, MAVProxy), API link "
+              f"{info_gcs['api']} (MAVSDK); the vehicle flies {args.scenario} as AUTO.MISSION, Hold takes over",
+              file=sys.stderr, flush=True)
     sitl = launcher.start("sitl", "sitl", [*common, *telemetry_argv, "--sim-port", str(args.sim_port),
                                            "--progress", "--record", str(sitl_record)], stdout_pipe=True)
     assert sitl.process.stdout is not None
@@ -290,7 +321,8 @@ def _fly(args: argparse.Namespace, config: Any, launcher: Launcher, stop: dict[s
                     info["sim_port"] = port
                     autopilot = launcher.start(
                         "autopilot", "autopilot",
-                        [*common, *telemetry_argv, "--sim-port", str(port), "--record", str(autopilot_record)])
+                        [*common, *telemetry_argv, *gcs_argv, "--sim-port", str(port),
+                         "--record", str(autopilot_record)])
                 elif m := progress_re.search(line):
                     progress.show(f"fly: t {float(m.group(1)):6.1f} s of {float(m.group(2)):.1f} s "
                                   f"({time.monotonic() - started:.1f} s wall)")

@@ -19,6 +19,7 @@ import pytest
 import yaml
 
 from quadmpc.config import load_config
+from quadmpc.mavlink_transport import free_udp_port
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -73,6 +74,44 @@ def test_log_on_a_volume_and_gcs_ports_published(compose):
     assert autopilot[autopilot.index("--sim-host") + 1] == "sitl"
 
 
+def option(command: list[str], name: str) -> str:
+    return command[command.index(name) + 1]
+
+
+def test_autopilot_links_bind_the_published_ports_and_send_to_the_host(compose):
+    """The vehicle's ends of its ground-control and API links are the ports compose publishes (on
+    the host's loopback), bound on every container address so the published ports reach them;
+    they send to QGroundControl (14550) and MAVSDK (14540) on the host."""
+    autopilot = compose["services"]["autopilot"]
+    command = autopilot["command"]
+    assert "--no-gcs" not in command and "--scenario" in command
+    published = {}
+    for port in autopilot["ports"]:
+        host_ip, host_port, container = port.split(":")
+        assert host_ip == "127.0.0.1"
+        number, protocol = container.split("/")
+        assert protocol == "udp" and host_port == number
+        published[int(number)] = port
+    assert set(published) == {int(option(command, "--gcs-bind-port")), int(option(command, "--api-bind-port"))}
+    assert (option(command, "--gcs-bind-port"), option(command, "--api-bind-port")) == ("18570", "14580")
+    assert option(command, "--gcs-bind-host") == "0.0.0.0"
+    assert (option(command, "--gcs-host"), option(command, "--gcs-port")) == ("host.docker.internal", "14550")
+    assert (option(command, "--api-host"), option(command, "--api-port")) == ("host.docker.internal", "14540")
+    assert "host.docker.internal:host-gateway" in autopilot["extra_hosts"]
+    # And the command line means what it says: the autopilot's own parser reads it so.
+    import argparse
+
+    from autopilot.cli import add_arguments, gcs_options_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(command[2:])
+    options, _ = gcs_options_from_args(args, load_config(None))
+    assert options.bind_host == "0.0.0.0" and (options.gcs_bind_port, options.api_bind_port) == (18570, 14580)
+    assert options.gcs_target == ("host.docker.internal", 14550)
+    assert options.api_target == ("host.docker.internal", 14540)
+
+
 def test_dockerfile_is_one_debian_python_image_with_every_package():
     text = (ROOT / "Dockerfile").read_text()
     (base,) = re.findall(r"^FROM\s+(\S+)", text, flags=re.M)
@@ -122,8 +161,16 @@ def test_compose_services_run_here_and_log_the_flight(compose, tmp_path):
     config = tmp_path / "compose.toml"
     config.write_text(dockerfile_config().replace("host.docker.internal", "127.0.0.1"))
     log = tmp_path / "flight.db"
+    # The vehicle's fixed link ports become free ones here, and its targets a test socket (the
+    # host's 14550 and 14540 may belong to someone else's ground station).
+    gcs_bind, api_bind, gcs_port = free_udp_port(), free_udp_port(), free_udp_port()
     replacements = {"--zenoh-connect": {"tcp/zenoh:7447": router_endpoint},
                     "--sim-host": {"sitl": "127.0.0.1", "0.0.0.0": "127.0.0.1"},
+                    "--gcs-host": {"host.docker.internal": "127.0.0.1"},
+                    "--api-host": {"host.docker.internal": "127.0.0.1"},
+                    "--gcs-port": {"14550": str(gcs_port)}, "--api-port": {"14540": "0"},
+                    "--gcs-bind-host": {"0.0.0.0": "127.0.0.1"},
+                    "--gcs-bind-port": {"18570": str(gcs_bind)}, "--api-bind-port": {"14580": str(api_bind)},
                     "--sim-port": {"4560": sim_port}, "--log": {"/data/flight.db": str(log)},
                     "--config": {"/etc/quadmpc/compose.toml": str(config)}}
     services = compose["services"]
@@ -141,6 +188,9 @@ def test_compose_services_run_here_and_log_the_flight(compose, tmp_path):
             autopilot = start(services["autopilot"], replacements, ready="", extra=[])
             running.append(autopilot)
             assert sitl.wait(120) == 0, sitl.text
+            autopilot_lines = "".join(autopilot.lines)
+            assert (f"gcs udp:127.0.0.1:{gcs_bind} -> udp:127.0.0.1:{gcs_port}, "
+                    f"api udp:127.0.0.1:{api_bind} -> whoever speaks") in autopilot_lines, autopilot_lines
         else:  # the services are not built yet: real publishers in client mode stand in
             src = Process([sys.executable, str(TESTS / "telemetry_source.py"), "--mode", "client",
                            "--connect", router_endpoint, "--steps", "15"])
