@@ -22,6 +22,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    # Run as a script, this checkout's packages must win over any installed copy (the subprocesses
+    # get the same through PYTHONPATH).
+    sys.path.insert(0, str(ROOT))
 
 
 def _env() -> dict[str, str]:

@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import errno
 import gc
+import operator
 import os
 import select
 import socket
+import struct
 import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -44,6 +46,70 @@ SITL_COMPONENT_ID: Final = mavlink2.MAV_COMP_ID_USER1
 AUTOPILOT_COMPONENT_ID: Final = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
 MAX_DATAGRAM_BYTES: Final = 65535
+
+_V2_MARKER: Final = mavlink2.PROTOCOL_MARKER_V2
+_V2_HEADER: Final = struct.Struct("<BBBBBBBHB")
+"""magic, len, incompat_flags, compat_flags, seq, sysid, compid, msgid bits 0-15, msgid bits 16-23."""
+_V2_OVERHEAD: Final = 12
+"""Header (10) and CRC (2) bytes of an unsigned MAVLink 2 frame."""
+_crc16_mcrf4xx = getattr(mavlink2, "mcrf4xx", None)
+"""pymavlink's compiled CRC (fastcrc) when it has one; else the fast paths below stay off."""
+
+
+class _HotMessage:
+    """Precomputed framing of one message type that crosses the simulator link every state period.
+
+    pack and parse here give exactly the bytes and the message objects pymavlink's own `pack` and
+    `parse_buffer` give (tested on random messages): the same struct layout, MAVLink 2's trailing
+    zero truncation, CRC with crc_extra, and the same fields set on the decoded object. What is
+    skipped is pymavlink's per-byte state machine and per-call bookkeeping.
+    """
+
+    def __init__(self, msgtype: type) -> None:
+        self.msgtype = msgtype
+        self.msg_id = int(msgtype.id)
+        self.crc_extra = bytes([msgtype.crc_extra])
+        self.unpacker = msgtype.unpacker
+        # (start index in the unpacked tuple, count) of each constructor argument, as decode does it.
+        wire_lengths = list(msgtype.lengths)
+        self.slices = [(sum(wire_lengths[:order]), wire_lengths[order]) for order in msgtype.orders]
+        # The fields in wire order, for packing; array fields are spread.
+        self.wire_values = operator.attrgetter(*msgtype.ordered_fieldnames)
+        self.arrays = [bool(n) for n in msgtype.array_lengths]
+        self.flat = not any(self.arrays)
+
+    def payload(self, message: MAVLinkMessage) -> bytes:
+        values = self.wire_values(message)
+        if self.flat:
+            return self.unpacker.pack(*values)
+        spread: list[Any] = []
+        for value, is_array in zip(values, self.arrays):
+            if is_array:
+                spread.extend(value)
+            else:
+                spread.append(value)
+        return self.unpacker.pack(*spread)
+
+    def decode(self, frame: bytes, header: tuple[int, ...]) -> MAVLinkMessage:
+        _magic, mlen, incompat, compat, seq, system, component, _lo, _hi = header
+        body = bytearray(frame[10:-2])
+        size = self.unpacker.size
+        if len(body) < size:
+            body.extend(bytes(size - len(body)))
+        t = self.unpacker.unpack(body[:size])
+        args = [t[start] if count == 1 else list(t[start:start + count]) for start, count in self.slices]
+        message = self.msgtype(*args)
+        msgbuf = bytearray(frame)
+        message._signed = False
+        message._msgbuf = msgbuf
+        message._payload = msgbuf[6:-2]  # what pymavlink's decode stores (its v1 offset, kept as is)
+        message._crc = frame[-2] | (frame[-1] << 8)
+        message._header = mavlink2.MAVLink_header(self.msg_id, incompat, compat, mlen, seq, system, component)
+        return message
+
+
+_HOT_MESSAGES: Final = {cls.id: _HotMessage(cls) for cls in (
+    mavlink2.MAVLink_hil_state_message, mavlink2.MAVLink_hil_actuator_controls_message)}
 
 
 @dataclass
@@ -102,9 +168,43 @@ class MavlinkCodec:
 
     def pack(self, message: MAVLinkMessage) -> bytes:
         """One frame with this endpoint's ids and the next sequence number."""
-        frame = message.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        return bytes(frame)
+        mav = self.mav
+        hot = _HOT_MESSAGES.get(getattr(message, "id", None)) if _crc16_mcrf4xx is not None else None
+        if hot is not None and not mav.signing.sign_outgoing and type(message) is hot.msgtype:
+            frame = self._pack_hot(hot, message)
+        else:
+            frame = bytes(message.pack(mav))
+        mav.seq = (mav.seq + 1) % 256
+        return frame
+
+    def _pack_hot(self, hot: _HotMessage, message: MAVLinkMessage) -> bytes:
+        """pymavlink's MAVLink 2 `_pack` for an unsigned frame, without its per-call objects."""
+        payload = hot.payload(message)
+        # MAVLink 2 drops trailing zero bytes of the payload (at least one byte stays).
+        trimmed = payload.rstrip(b"\0") or payload[:1]
+        mav = self.mav
+        header = _V2_HEADER.pack(_V2_MARKER, len(trimmed), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                                 hot.msg_id & 0xFFFF, hot.msg_id >> 16)
+        crc = _crc16_mcrf4xx(header[1:] + trimmed + hot.crc_extra, 0xFFFF)
+        return header + trimmed + bytes((crc & 0xFF, crc >> 8))
+
+    def _parse_hot(self, datagram: bytes) -> MAVLinkMessage | None:
+        """The message of a datagram that is exactly one unsigned, CRC-valid MAVLink 2 frame of a hot
+        message type (HIL_STATE, HIL_ACTUATOR_CONTROLS); None: anything else, for pymavlink's path."""
+        if (_crc16_mcrf4xx is None or len(datagram) < _V2_OVERHEAD or datagram[0] != _V2_MARKER
+                or datagram[2] != 0 or len(datagram) != datagram[1] + _V2_OVERHEAD
+                or self.mav.signing.secret_key is not None):
+            return None
+        hot = _HOT_MESSAGES.get(datagram[7] | (datagram[8] << 8) | (datagram[9] << 16))
+        if hot is None:
+            return None
+        crc = _crc16_mcrf4xx(datagram[1:-2] + hot.crc_extra, 0xFFFF)
+        if crc != datagram[-2] | (datagram[-1] << 8):
+            return None
+        try:
+            return hot.decode(datagram, _V2_HEADER.unpack_from(datagram))
+        except Exception:  # noqa: BLE001 - pymavlink's path counts what this one cannot take
+            return None
 
     def _reset_parser(self) -> None:
         mav = self.mav
@@ -117,6 +217,10 @@ class MavlinkCodec:
         """The valid messages of one datagram. A datagram with any bad part is counted once, by its
         first fault, and its valid frames (if any) are still returned."""
         self.counters.datagrams += 1
+        hot = self._parse_hot(datagram)
+        if hot is not None:
+            self.counters.messages += 1
+            return [hot]
         fault: str | None = None
         messages: list[MAVLinkMessage] = []
         try:

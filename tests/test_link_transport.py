@@ -243,3 +243,49 @@ def test_geodetic_from_ecef_one_point_is_the_array_answer() -> None:
     for k in range(len(points)):
         one = frames.geodetic_from_ecef(points[k])
         np.testing.assert_allclose(one, (lat[k], lon[k], h[k]), rtol=0, atol=1e-9)
+
+
+def _random_hot_messages(rng: np.random.Generator, n: int) -> list:
+    messages = []
+    for k in range(n):
+        floats = rng.normal(size=6).astype(np.float32).tolist()
+        ints = [int(v) for v in rng.integers(-2**31, 2**31 - 1, 3)] + [int(v) for v in rng.integers(-2**15, 2**15 - 1, 6)]
+        if k % 5 == 0:
+            ints[-3:] = [0, 0, 0]  # trailing zero bytes: MAVLink 2 truncates them
+        messages.append(mavlink2.MAVLink_hil_state_message(int(rng.integers(0, 2**63)), *floats, *ints))
+        controls = rng.uniform(0.0, 1.0, 16).astype(np.float32).tolist()
+        if k % 3 == 0:
+            controls[4:] = [0.0] * 12
+        messages.append(mavlink2.MAVLink_hil_actuator_controls_message(
+            int(rng.integers(0, 2**63)), controls, int(rng.choice([0, ARMED_MODE])), int(rng.choice([0, 1]))))
+    messages.append(mavlink2.MAVLink_hil_actuator_controls_message(0, [0.0] * 16, 0, 0))  # all-zero payload
+    return messages
+
+
+def test_hot_message_frames_are_pymavlinks_bytes() -> None:
+    """The simulator link's own framing of HIL_STATE and HIL_ACTUATOR_CONTROLS against pymavlink's
+    MAVLink.pack, byte for byte, across sequence-number wrap."""
+    ours, theirs = MavlinkCodec(7, 25), mavlink2.MAVLink(None, srcSystem=7, srcComponent=25)
+    for message in _random_hot_messages(np.random.default_rng(6), 150):
+        frame = ours.pack(message)
+        expected = bytes(message.pack(theirs))
+        theirs.seq = (theirs.seq + 1) % 256
+        assert frame == expected
+
+
+def test_hot_message_parse_is_pymavlinks_parse() -> None:
+    """Parsed through the fast path: the same message class, fields and header as pymavlink's parser."""
+    sender, ours = MavlinkCodec(3, 1), MavlinkCodec(3, 200)
+    for message in _random_hot_messages(np.random.default_rng(7), 100):
+        frame = sender.pack(message)
+        [fast] = ours.parse_datagram(frame)
+        reference = mavlink2.MAVLink(None)
+        [slow] = reference.parse_buffer(frame)
+        assert type(fast) is type(slow) and fast.get_type() == slow.get_type()
+        assert fast.to_dict() == slow.to_dict()
+        assert (fast.get_srcSystem(), fast.get_srcComponent(), fast.get_seq()) == \
+            (slow.get_srcSystem(), slow.get_srcComponent(), slow.get_seq())
+        assert vars(fast._header) == vars(slow._header)
+        assert (fast._msgbuf, fast._payload, fast._crc, fast._signed) == \
+            (slow._msgbuf, slow._payload, slow._crc, slow._signed)
+    assert ours.counters.messages == ours.counters.datagrams and ours.counters.dropped == 0
