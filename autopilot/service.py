@@ -34,7 +34,7 @@ from autopilot.gcs_link import apply_intent
 from autopilot.hil_link import actuator_controls_message, autopilot_heartbeat, course_state, hil_state_fields
 from quadmpc.config import Config
 from quadmpc.flight_record import DISTURBANCE_AXES
-from quadmpc.mavlink_transport import AUTOPILOT_COMPONENT_ID, Address, UdpMavlinkEndpoint
+from quadmpc.mavlink_transport import AUTOPILOT_COMPONENT_ID, Address, UdpMavlinkEndpoint, prepare_for_real_time
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import N_ROTORS, N_STATES, FloatArray
 
@@ -466,6 +466,7 @@ def run_autopilot(config: Config, options: AutopilotOptions, controller_name: st
           file=err, flush=True)
 
     previous = {s: signal.signal(s, service.stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    prepare_for_real_time()
     try:
         service.run()
     except StopRequested as exc:
