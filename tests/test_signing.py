@@ -133,6 +133,9 @@ def test_signing_end_to_end_with_the_real_processes(tmp_path):
     signed = GcsClient(port, signing_key=KEY)
     try:
         assert signed.wait("HEARTBEAT", 15.0) is not None, vehicle.logs()
+        # Armable once the simulator's states flow: wait for the pre-arm bit, as MAVSDK does.
+        assert signed.wait("SYS_STATUS", 10.0,
+                           lambda s: s.onboard_control_sensors_health & m.MAV_SYS_STATUS_PREARM_CHECK), vehicle.logs()
         assert signed.command(400, 1).result == m.MAV_RESULT_ACCEPTED
         assert signed.wait("HEARTBEAT", 3.0, lambda h: h.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
         assert signed.command(400, 0).result == m.MAV_RESULT_ACCEPTED
