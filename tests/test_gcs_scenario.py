@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -35,6 +36,8 @@ from test_sitl_autopilot import start_autopilot, start_sitl, stop  # noqa: E402
 
 AUTO_MISSION = (4 << 16) | (4 << 24)
 AUTO_LOITER = (4 << 16) | (3 << 24)
+HOLD_WATCHED_S = 30.0
+"""Simulated seconds the real-process takeover test watches the hold before stopping the flight."""
 
 
 def state_at(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
@@ -170,8 +173,9 @@ def test_lockstep_scenario_watched_by_a_gcs_refused_then_taken_over_with_hold(tm
     port = free_udp_port()
     client = GcsClient(port)
     s_rec, a_rec = tmp_path / "sitl.npz", tmp_path / "autopilot.npz"
-    # Long enough that the takeover comes while the sitl still flies (the path itself is 40 s).
-    common = ["--scenario", "mpc-path", "--duration", "150"]
+    # A flight far longer than the test (the path itself is 40 s): the takeover comes while the sitl
+    # still flies however fast lockstep runs, and SIGTERM ends it once the hold has been watched.
+    common = ["--scenario", "mpc-path", "--duration", "100000"]
     sitl, sim_port, sitl_err = start_sitl(tmp_path, *common, "--record", str(s_rec))
     autopilot = None
     try:
@@ -243,7 +247,19 @@ def test_lockstep_scenario_watched_by_a_gcs_refused_then_taken_over_with_hold(tm
         ack, texts = command_with_text(client, m.MAV_CMD_NAV_LAND)
         assert ack.result == m.MAV_RESULT_DENIED and any("no ground" in t for t in texts)
 
-        assert sitl.wait(120) == 0, sitl_err.read_text()
+        # Let the vehicle keep the hold for HOLD_WATCHED_S of simulated time (GPS_RAW_INT carries the
+        # simulated time_usec), however fast or slow lockstep runs, then stop the sitl, then the autopilot.
+        first = client.wait("GPS_RAW_INT", 10.0)
+        assert first is not None, ap_err.read_text()
+        until_usec = first.time_usec + int(HOLD_WATCHED_S * 1e6)
+        deadline = time.monotonic() + 300.0
+        latest = first
+        while latest.time_usec < until_usec:
+            assert sitl.poll() is None, sitl_err.read_text()
+            assert time.monotonic() < deadline, (latest.time_usec, until_usec, sitl_err.read_text())
+            latest = client.wait("GPS_RAW_INT", 10.0) or latest
+        assert stop(sitl) == 128 + signal.SIGTERM, sitl_err.read_text()
+        assert "stopped by SIGTERM" in sitl_err.read_text()
         assert stop(autopilot) == 0
         log = ap_err.read_text()
     finally:
@@ -269,6 +285,7 @@ def test_lockstep_scenario_watched_by_a_gcs_refused_then_taken_over_with_hold(tm
     assert differs.size > 0
     k = int(differs[0])
     assert 0 < k < len(expected) - 50
+    assert ap["time_usec"][-1] - ap["time_usec"][k] >= HOLD_WATCHED_S * 1e6  # watched that long
     hold = ap["reference"][k]
     # (This client sends no heartbeat, so no GCS-loss failsafe re-centres the hold; one that did would
     # move it by the vehicle's millimetre offset from it.)
