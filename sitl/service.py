@@ -39,7 +39,6 @@ from quadmpc.scenarios import make_scenario
 from quadmpc.vehicle import N_ROTORS, N_STATES, FloatArray
 from sitl.hil_link import ActuatorCommand, actuator_command_from_message, hil_state_message, simulator_heartbeat
 from sitl.ground import ground_contact
-from sitl.integrators import course_rk4_interval
 from sitl.plant import Plant
 
 HEARTBEAT_PERIOD_S = 1.0
@@ -157,15 +156,8 @@ class Simulator:
         self.motors_running = False
 
     def advance(self) -> None:
-        """One state period of physics with the held command.
-
-        Plant.advance's RK4 path, fused for the course model (sitl.integrators.course_rk4_interval:
-        the same arithmetic, about 5x faster than rk4_interval over vehicle.dynamics).
-        """
-        plant, duration_s = self.plant, self.period_us * 1e-6
-        plant.state = course_rk4_interval(plant.params, plant.loads, plant.state, self.held_command, duration_s,
-                                          plant.settings.physics_rate_hz)
-        plant.time_s += duration_s
+        """One state period of physics with the held command (Plant.advance: fused RK4)."""
+        self.plant.advance(self.held_command, self.period_us * 1e-6)
         if self.ground:
             self.plant.state, self.on_ground = ground_contact(self.plant.state)
         self.time_usec += self.period_us
