@@ -101,6 +101,15 @@ class Autopilot:
         self.command = self.hover_command.copy() if self.armed else np.zeros(N_ROTORS)
         self.resets += 1
 
+    def control_due(self, time_usec: int) -> bool:
+        """Whether on_state at time_usec takes a control step (else it answers held_command())."""
+        return (self.armed and self.reference_source is not None
+                and (self.next_control_us is None or time_usec >= self.next_control_us))
+
+    def held_command(self) -> FloatArray:
+        """What on_state answers between control instants (zeros while disarmed)."""
+        return self.command if self.armed else np.zeros(N_ROTORS)
+
     def on_state(self, time_usec: int, measured_state: FloatArray) -> Decision:
         """The command to answer a state measured at time_usec (us of simulated time)."""
         if not self.armed or self.reference_source is None:
@@ -294,17 +303,21 @@ class AutopilotService:
                 return
         self.counters.states += 1
         self.last_time_usec = t_us
+        if not self.core.control_due(t_us):
+            # Between control instants the answer is the held command: it leaves first, and the
+            # decoding and the ground-control side follow (a mode change takes effect at the next state).
+            held = self.core.held_command()
+            frame = self.link.pack(actuator_controls_message(t_us, held, self.core.armed, self.options.lockstep))
+            self.last_answer = frame
+            self.link.send_frame(frame, sender)
+            state = course_state(fields, self.home, self.previous_state)
+            self.previous_state = state
+            self._apply_ground_control(t_us, state)
+            return
         state = course_state(fields, self.home, self.previous_state)
         self.previous_state = state
         tic = time.perf_counter()
-        if self.ground_control is not None:
-            # The ground station's modes decide armed and reference; a rebuilt controller (PARAM_SET)
-            # is swapped in here, between two steps. Never blocks: the links have their own thread.
-            intent = self.ground_control.on_state(t_us, state, self.core.command)
-            apply_intent(self.core, intent)
-            if intent.controller is not None:
-                self.controller_name = intent.controller_name
-                self.log(f"controller {intent.controller_name} rebuilt from new parameters, swapped in")
+        self._apply_ground_control(t_us, state)
         decision = self.core.on_state(t_us, state)
         wall = time.perf_counter() - tic
         frame = self.link.pack(actuator_controls_message(t_us, decision.rotor_command, decision.armed,
@@ -317,6 +330,17 @@ class AutopilotService:
                 self.counters.fallbacks += 1
             self.record.add(t_us, state, decision, wall)
             self._publish(t_us, state, decision, wall)
+
+    def _apply_ground_control(self, t_us: int, state: FloatArray) -> None:
+        """The ground station's intent for the state at t_us applied to the core (no-op without links)."""
+        if self.ground_control is not None:
+            # The ground station's modes decide armed and reference; a rebuilt controller (PARAM_SET)
+            # is swapped in here, between two steps. Never blocks: the links have their own thread.
+            intent = self.ground_control.on_state(t_us, state, self.core.command)
+            apply_intent(self.core, intent)
+            if intent.controller is not None:
+                self.controller_name = intent.controller_name
+                self.log(f"controller {intent.controller_name} rebuilt from new parameters, swapped in")
 
     def _publish(self, t_us: int, state: FloatArray, decision: Decision, wall_s: float) -> None:
         """Telemetry (quadmpc.telemetry schema), after the answer has left so it never delays it.
