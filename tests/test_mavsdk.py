@@ -74,6 +74,11 @@ def position_ned(telemetry: Telemetry) -> tuple[float, float, float]:
     return p.north_m, p.east_m, p.down_m
 
 
+def speed_ned(telemetry: Telemetry) -> float:
+    v = telemetry.position_velocity_ned().velocity
+    return float(np.linalg.norm([v.north_m_s, v.east_m_s, v.down_m_s]))
+
+
 def test_mavsdk_health_arm_takeoff_goto_hold_offboard_land(sdk_system):
     system, vehicle = sdk_system
     telemetry, action, param, offboard = Telemetry(system), Action(system), Param(system), Offboard(system)
@@ -98,6 +103,9 @@ def test_mavsdk_health_arm_takeoff_goto_hold_offboard_land(sdk_system):
     lat, lon, _ = geodetic_from_local_enu(np.array([2.0, 0.0, 2.5]), DEFAULT_HOME)
     action.goto_location(float(lat), float(lon), DEFAULT_HOME.alt_m + 2.5, 0.0)
     wait_for("goto reached", lambda: np.allclose(position_ned(telemetry), (0.0, 2.0, -2.5), atol=0.08), 25.0)
+    # Settled there: a hold commanded while still moving brakes (tilt <= 2 degrees, about 0.34 m/s^2)
+    # over a stopping distance that depends on when it came, which is not what this test is about.
+    wait_for("goto settled", lambda: speed_ned(telemetry) < 0.03, 15.0)
 
     action.hold()
     wait_for("hold", lambda: telemetry.flight_mode() == FlightMode.HOLD, 3.0)
