@@ -122,36 +122,59 @@ def _model_constants(params: VehicleParams) -> tuple[tuple[float, ...], tuple[fl
     return tuple(float(k) for k in params.mixing.ravel()), tuple(float(i) for i in params.inertia_kg_m2)
 
 
-def dynamics(params: VehicleParams, x: FloatArray, u: FloatArray,
-             loads: ExternalLoads = NO_LOADS) -> FloatArray:
-    """x_dot = f(x, u) of the course model; u is clipped (after adding the bias) inside.
-
-    Written out in scalars: the simulator calls this four times per RK4 substep at 250 Hz, and
-    numpy's per-call overhead on 3-vectors (np.cross alone) costs ten times the arithmetic.
-    """
-    mixing, (ix, iy, iz) = _model_constants(params)
+def rotor_wrench(params: VehicleParams, u: FloatArray,
+                 loads: ExternalLoads = NO_LOADS) -> tuple[float, float, float, float]:
+    """(F, M_alpha, M_beta, M_gamma) of rotor commands u: bias added, clipped, mixed (K u), plus
+    the external body moment. Constant over a control period, so integrators form it once."""
+    mixing, _inertia = _model_constants(params)
     lo, hi, bias = params.rotor_min, params.rotor_max, loads.rotor_bias
     u_list = u.tolist() if isinstance(u, np.ndarray) else [float(v) for v in u]
     u1, u2, u3, u4 = [min(max(v + bias, lo), hi) for v in u_list]
-    thrust = mixing[0] * u1 + mixing[1] * u2 + mixing[2] * u3 + mixing[3] * u4
-    mx = mixing[4] * u1 + mixing[5] * u2 + mixing[6] * u3 + mixing[7] * u4 + loads.moment_body_nm[0]
-    my = mixing[8] * u1 + mixing[9] * u2 + mixing[10] * u3 + mixing[11] * u4 + loads.moment_body_nm[1]
-    mz = mixing[12] * u1 + mixing[13] * u2 + mixing[14] * u3 + mixing[15] * u4 + loads.moment_body_nm[2]
-    wx, wy, wz, alpha, beta, _gamma, vx, vy, vz = (x.tolist() if isinstance(x, np.ndarray) else list(x))[:9]
-    mass = params.mass_kg + loads.mass_change_kg
-    sa, ca, sb, cb = math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta)
+    return (mixing[0] * u1 + mixing[1] * u2 + mixing[2] * u3 + mixing[3] * u4,
+            mixing[4] * u1 + mixing[5] * u2 + mixing[6] * u3 + mixing[7] * u4 + loads.moment_body_nm[0],
+            mixing[8] * u1 + mixing[9] * u2 + mixing[10] * u3 + mixing[11] * u4 + loads.moment_body_nm[1],
+            mixing[12] * u1 + mixing[13] * u2 + mixing[14] * u3 + mixing[15] * u4 + loads.moment_body_nm[2])
+
+
+RigidBody = tuple[float, float, float, float, float, float, float, float]
+"""(I_x, I_y, I_z, mass, g, F_x, F_y, F_z) of the plant, as floats for the scalar hot path."""
+
+
+def rigid_body(params: VehicleParams, loads: ExternalLoads = NO_LOADS) -> RigidBody:
+    """The constants rate_and_velocity_derivatives needs, formed once per interval by integrators."""
+    _mixing, (ix, iy, iz) = _model_constants(params)
     fx, fy, fz = loads.force_world_n
-    return np.array([
-        # omega_dot = I^-1 (M - omega x I omega), I diagonal
-        (mx - (iz - iy) * wy * wz) / ix,
-        (my - (ix - iz) * wz * wx) / iy,
-        (mz - (iy - ix) * wx * wy) / iz,
-        wx, wy, wz,
-        (thrust * sb + fx) / mass,
-        (-thrust * sa * cb + fy) / mass,
-        (thrust * ca * cb + fz) / mass - params.gravity_m_s2,
-        vx, vy, vz,
-    ])
+    return (ix, iy, iz, params.mass_kg + loads.mass_change_kg, params.gravity_m_s2,
+            float(fx), float(fy), float(fz))
+
+
+def rate_and_velocity_derivatives(body: RigidBody, wrench: tuple[float, float, float, float],
+                                  wx: float, wy: float, wz: float, alpha: float, beta: float,
+                                  ) -> tuple[float, float, float, float, float, float]:
+    """(omega_dot, v_dot) of the course model in scalars: the only place its equations are written.
+
+    omega_dot = I^-1 (M - omega x I omega) with I diagonal; v_dot = (F R e_z + F_ext) / m - g e_z.
+    (theta_dot = omega and p_dot = v complete f.) Scalars because the simulator evaluates this
+    20 times per state period and numpy's per-call cost on 3-vectors is ten times the arithmetic.
+    """
+    ix, iy, iz, mass, g, fx, fy, fz = body
+    thrust, mx, my, mz = wrench
+    sa, ca, sb, cb = math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta)
+    return ((mx - (iz - iy) * wy * wz) / ix,
+            (my - (ix - iz) * wz * wx) / iy,
+            (mz - (iy - ix) * wx * wy) / iz,
+            (thrust * sb + fx) / mass,
+            (-thrust * sa * cb + fy) / mass,
+            (thrust * ca * cb + fz) / mass - g)
+
+
+def dynamics(params: VehicleParams, x: FloatArray, u: FloatArray,
+             loads: ExternalLoads = NO_LOADS) -> FloatArray:
+    """x_dot = f(x, u) of the course model; u is clipped (after adding the bias) inside."""
+    wx, wy, wz, alpha, beta, _gamma, vx, vy, vz = (x.tolist() if isinstance(x, np.ndarray) else list(x))[:9]
+    d = rate_and_velocity_derivatives(rigid_body(params, loads), rotor_wrench(params, u, loads),
+                                      wx, wy, wz, alpha, beta)
+    return np.array([d[0], d[1], d[2], wx, wy, wz, d[3], d[4], d[5], vx, vy, vz])
 
 
 def _skew(w: FloatArray) -> FloatArray:
@@ -195,17 +218,15 @@ def hover_trim(params: VehicleParams) -> FloatArray:
     Solved rather than typed in so that a changed mass, gain or arm moves it. For the course
     vehicle it is m g / (4 k_F) = 0.70071 on every rotor.
     """
-    x0 = np.zeros(N_STATES)
     guess = np.full(N_ROTORS, 0.5 * (params.rotor_min + params.rotor_max))
+    body = rigid_body(params)
 
     def residual(u: FloatArray) -> FloatArray:
-        # Unclipped, so the root is not hidden by the saturation's flat region.
-        wrench = params.mixing @ u
-        x_dot = np.empty(N_STATES)
-        x_dot[OMEGA] = wrench[1:] / np.asarray(params.inertia_kg_m2)
-        x_dot[VEL] = (wrench[0] * thrust_direction(0.0, 0.0)
-                      - np.array([0.0, 0.0, params.mass_kg * params.gravity_m_s2])) / params.mass_kg
-        return np.concatenate([x_dot[OMEGA], x_dot[VEL][2:]])
+        # f(0, u) through the model's own equations, unclipped so that the root is not hidden by
+        # the saturation's flat region; the other components of f vanish at x = 0 by themselves.
+        wrench = tuple((params.mixing @ u).tolist())
+        d = rate_and_velocity_derivatives(body, wrench, 0.0, 0.0, 0.0, 0.0, 0.0)  # type: ignore[arg-type]
+        return np.array([d[0], d[1], d[2], d[5]])
 
     solution = scipy.optimize.root(residual, guess, tol=1e-14)
     if not solution.success:

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from functools import lru_cache
 
 import numpy as np
 import scipy.integrate
 
-from quadmpc.vehicle import ExternalLoads, FloatArray, VehicleParams
+from quadmpc.vehicle import ExternalLoads, FloatArray, VehicleParams, rate_and_velocity_derivatives, rigid_body, rotor_wrench
 
 Dynamics = Callable[[FloatArray, FloatArray], FloatArray]
 """f(x, u) -> x_dot."""
@@ -43,11 +41,6 @@ def rk45_interval(f: Dynamics, x: FloatArray, u: FloatArray, duration_s: float,
     return solution.y[:, -1]
 
 
-@lru_cache(maxsize=8)
-def _course_constants(params: VehicleParams) -> tuple[tuple[float, ...], tuple[float, float, float]]:
-    return tuple(params.mixing.ravel().tolist()), tuple(float(i) for i in params.inertia_kg_m2)
-
-
 def course_rk4_interval(params: VehicleParams, loads: ExternalLoads, x: FloatArray, u: FloatArray,
                         duration_s: float, rate_hz: float) -> FloatArray:
     """rk4_interval of the course model quadmpc.vehicle.dynamics(params, x, u, loads), fused.
@@ -65,39 +58,24 @@ def course_rk4_interval(params: VehicleParams, loads: ExternalLoads, x: FloatArr
     n_steps = max(1, int(np.ceil(duration_s * rate_hz - 1e-9)))
     h = duration_s / n_steps
     h2, h6 = 0.5 * h, h / 6.0
-    m, (ix, iy, iz) = _course_constants(params)
-    lo, hi, bias = params.rotor_min, params.rotor_max, loads.rotor_bias
-    u_list = u.tolist() if isinstance(u, np.ndarray) else [float(v) for v in u]
-    u1, u2, u3, u4 = [min(max(v + bias, lo), hi) for v in u_list]
-    thrust = m[0] * u1 + m[1] * u2 + m[2] * u3 + m[3] * u4
-    mx = m[4] * u1 + m[5] * u2 + m[6] * u3 + m[7] * u4 + loads.moment_body_nm[0]
-    my = m[8] * u1 + m[9] * u2 + m[10] * u3 + m[11] * u4 + loads.moment_body_nm[1]
-    mz = m[12] * u1 + m[13] * u2 + m[14] * u3 + m[15] * u4 + loads.moment_body_nm[2]
-    mass = params.mass_kg + loads.mass_change_kg
-    fx, fy, fz = loads.force_world_n
-    g = params.gravity_m_s2
-    cx, cy, cz = iz - iy, ix - iz, iy - ix
-    sin, cos = math.sin, math.cos
-
-    def rates_and_accel(wx: float, wy: float, wz: float, alpha: float, beta: float
-                        ) -> tuple[float, float, float, float, float, float]:
-        sa, ca, sb, cb = sin(alpha), cos(alpha), sin(beta), cos(beta)
-        return ((mx - cx * wy * wz) / ix, (my - cy * wz * wx) / iy, (mz - cz * wx * wy) / iz,
-                (thrust * sb + fx) / mass, (-thrust * sa * cb + fy) / mass, (thrust * ca * cb + fz) / mass - g)
-
+    # The wrench is constant over the interval (the input is held); the derivatives are the
+    # vehicle model's own scalar function, so the equations live in quadmpc/vehicle.py alone.
+    wrench = rotor_wrench(params, u, loads)
+    body = rigid_body(params, loads)
+    derivatives = rate_and_velocity_derivatives
     wx, wy, wz, a, b, c, vx, vy, vz, px, py, pz = state.tolist()
     for _ in range(n_steps):
         # Stage k: the derivative of the angles is the stage's omega, of the position its velocity.
-        d1 = rates_and_accel(wx, wy, wz, a, b)
+        d1 = derivatives(body, wrench, wx, wy, wz, a, b)
         wx2, wy2, wz2 = wx + h2 * d1[0], wy + h2 * d1[1], wz + h2 * d1[2]
         vx2, vy2, vz2 = vx + h2 * d1[3], vy + h2 * d1[4], vz + h2 * d1[5]
-        d2 = rates_and_accel(wx2, wy2, wz2, a + h2 * wx, b + h2 * wy)
+        d2 = derivatives(body, wrench, wx2, wy2, wz2, a + h2 * wx, b + h2 * wy)
         wx3, wy3, wz3 = wx + h2 * d2[0], wy + h2 * d2[1], wz + h2 * d2[2]
         vx3, vy3, vz3 = vx + h2 * d2[3], vy + h2 * d2[4], vz + h2 * d2[5]
-        d3 = rates_and_accel(wx3, wy3, wz3, a + h2 * wx2, b + h2 * wy2)
+        d3 = derivatives(body, wrench, wx3, wy3, wz3, a + h2 * wx2, b + h2 * wy2)
         wx4, wy4, wz4 = wx + h * d3[0], wy + h * d3[1], wz + h * d3[2]
         vx4, vy4, vz4 = vx + h * d3[3], vy + h * d3[4], vz + h * d3[5]
-        d4 = rates_and_accel(wx4, wy4, wz4, a + h * wx3, b + h * wy3)
+        d4 = derivatives(body, wrench, wx4, wy4, wz4, a + h * wx3, b + h * wy3)
         a += h6 * (wx + 2.0 * wx2 + 2.0 * wx3 + wx4)
         b += h6 * (wy + 2.0 * wy2 + 2.0 * wy3 + wy4)
         c += h6 * (wz + 2.0 * wz2 + 2.0 * wz3 + wz4)
