@@ -25,6 +25,15 @@ def _pyplot():
     return plt
 
 
+def _save(fig, record: FlightRecord, path: Path) -> Path:  # noqa: ANN001 - a matplotlib Figure
+    """Title, layout, PNG, and the figure closed (Agg keeps every open figure in memory)."""
+    fig.suptitle(_title(record))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
+
+
 def _title(record: FlightRecord) -> str:
     bias = f", rotor bias {record.rotor_bias:+.2f}" if record.rotor_bias else ""
     return f"{record.controller} on {record.scenario}{bias}"
@@ -50,11 +59,7 @@ def path_figure(record: FlightRecord, path: Path) -> Path:
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend()
-    fig.suptitle(_title(record))
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, record, path)
 
 
 def states_figure(record: FlightRecord, path: Path) -> Path:
@@ -98,11 +103,7 @@ def states_figure(record: FlightRecord, path: Path) -> Path:
     ax.set_xlabel("time [s]")
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    fig.suptitle(_title(record))
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, record, path)
 
 
 def inputs_figure(record: FlightRecord, path: Path) -> Path:
@@ -131,11 +132,7 @@ def inputs_figure(record: FlightRecord, path: Path) -> Path:
         ax.legend(ncol=4, fontsize=8)
         ax.grid(True, alpha=0.3)
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(_title(record))
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, record, path)
 
 
 def disturbance_figure(record: FlightRecord, path: Path) -> Path | None:
@@ -160,11 +157,7 @@ def disturbance_figure(record: FlightRecord, path: Path) -> Path | None:
         ax.legend(fontsize=8)
         ax.grid(True, alpha=0.3)
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(_title(record))
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, record, path)
 
 
 def write_flight_figures(record: FlightRecord, out_dir: str | Path) -> list[Path]:
