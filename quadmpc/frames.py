@@ -44,7 +44,7 @@ from typing import Any, Final, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from quadmpc.vehicle import N_STATES, OMEGA, POS, THETA, VEL
+from quadmpc.vehicle import N_STATES
 
 FloatArray = NDArray[np.float64]
 
@@ -381,37 +381,13 @@ def geodetic_from_ecef(ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray, Float
     if xyz.shape == (3,):
         lat_deg, lon_deg, h_m = _geodetic_of_ecef(*xyz.tolist())
         return np.float64(lat_deg), np.float64(lon_deg), np.float64(h_m)
-    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
-    a, b, e2 = WGS84_A_M, WGS84_B_M, WGS84_E2
-    ep2 = (a * a - b * b) / (b * b)
-    p = np.hypot(x, y)
-    f = 54.0 * b * b * z * z
-    g = p * p + (1.0 - e2) * z * z - e2 * (a * a - b * b)
-    c = e2 * e2 * f * p * p / (g * g * g)
-    s = np.cbrt(1.0 + c + np.sqrt(c * c + 2.0 * c))
-    k = s + 1.0 + 1.0 / s
-    pp = f / (3.0 * k * k * g * g)
-    q = np.sqrt(1.0 + 2.0 * e2 * e2 * pp)
-    r0 = (-pp * e2 * p / (1.0 + q)
-          + np.sqrt(np.maximum(0.5 * a * a * (1.0 + 1.0 / q) - pp * (1.0 - e2) * z * z / (q * (1.0 + q))
-                               - 0.5 * pp * p * p, 0.0)))
-    u = np.hypot(p - e2 * r0, z)
-    v = np.sqrt((p - e2 * r0) ** 2 + (1.0 - e2) * z * z)
-    z0 = b * b * z / (a * v)
-    lat = np.arctan2(z + ep2 * z0, p)
-    h = u * (1.0 - b * b / (a * v))
-    # Refine: for the current latitude, the height and the latitude consistent with (p, z).
-    for _ in range(2):
-        sin_lat, cos_lat = np.sin(lat), np.cos(lat)
-        n = a / np.sqrt(1.0 - e2 * sin_lat * sin_lat)
-        # Height along the normal, stable at every latitude (projection on the normal direction).
-        h = p * cos_lat + z * sin_lat - a * a / n
-        lat = np.arctan2(z * (n + h), p * (n * (1.0 - e2) + h))
-    sin_lat, cos_lat = np.sin(lat), np.cos(lat)
-    n = a / np.sqrt(1.0 - e2 * sin_lat * sin_lat)
-    h = p * cos_lat + z * sin_lat - a * a / n
-    lon = np.arctan2(y, x)
-    return np.degrees(lat), np.degrees(lon), h
+    if xyz.shape[-1:] != (3,):
+        raise ValueError(f"ecef_m: expected shape (..., 3), got {xyz.shape}")
+    # One algorithm, written once in scalars (_geodetic_of_ecef), applied point by point: arrays
+    # here are test grids and exports, never the per-message path.
+    flat = np.array([_geodetic_of_ecef(*point) for point in xyz.reshape(-1, 3).tolist()]).reshape(-1, 3)
+    shape = xyz.shape[:-1]
+    return flat[:, 0].reshape(shape), flat[:, 1].reshape(shape), flat[:, 2].reshape(shape)
 
 
 def _geodetic_of_ecef(x: float, y: float, z: float) -> tuple[float, float, float]:
