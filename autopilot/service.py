@@ -16,6 +16,7 @@ schedule starts again.
 from __future__ import annotations
 
 import dataclasses
+import math
 import socket
 import sys
 import time
@@ -68,6 +69,8 @@ class AutopilotCounters:
     """HIL_STATE from an address other than the simulator this autopilot connects to: dropped."""
     controller_faults: int = 0
     """Steps where the controller raised or returned an unusable command: hover flown instead."""
+    feedback_answers: int = 0
+    """Real time: control instants answered by the prepared feedback law before their step ran."""
 
 
 @dataclass
@@ -85,6 +88,8 @@ class AutopilotRecord:
     disturbance_estimate: list[FloatArray] = field(default_factory=list)
     subsystem_inputs: list[FloatArray] = field(default_factory=list)
     target_state: list[FloatArray] = field(default_factory=list)
+    feedback_error: list[float] = field(default_factory=list)
+    """How far the feedback law's answer was from the step's own command (NaN: the step answered)."""
     events: list[str] = field(default_factory=list)
 
     def add(self, time_usec: int, measured: FloatArray, decision: Decision, wall_s: float) -> None:
@@ -92,7 +97,8 @@ class AutopilotRecord:
         assert step is not None and decision.reference is not None
         self.time_usec.append(time_usec)
         self.reference.append(decision.reference.as_vector())
-        self.rotor_command.append(np.asarray(step.rotor_command, dtype=float))
+        self.rotor_command.append(np.asarray(decision.rotor_command, dtype=float))
+        self.feedback_error.append(decision.feedback_error)
         self.step_wall_s.append(wall_s)
         self.iterations.append(int(step.iterations))
         self.status.append(str(step.status))
@@ -122,6 +128,7 @@ class AutopilotRecord:
             "target_state": rows(self.target_state, N_STATES),
             "disturbance_estimate": rows(self.disturbance_estimate, 4),
             "subsystem_inputs": rows(self.subsystem_inputs, 4),
+            "feedback_error": np.asarray(self.feedback_error, dtype=float),
             "events": np.asarray(self.events, dtype=str),
         }
         save_record(path, arrays, counters)
@@ -196,8 +203,16 @@ class AutopilotService:
         self._late_schedule: tuple[FloatArray, int | None] = (np.zeros(N_ROTORS), None)
         """The core's held command and next control instant as the stand-in left them."""
         self._in_alarm = False
+        self._standing_in = False
+        """The alarm stands in for the loop while a step the law has answered runs late."""
         self._deferred_swap: FlightIntent | None = None
         """A rebuilt controller heard while a late step still solved, swapped in once it returned."""
+        self._answered_early: tuple[int, Address, FloatArray, float] | None = None
+        """The control instant the feedback law has answered, while its step runs."""
+        self._feedback = not options.lockstep and config.autopilot.feedback_law
+        """Real time: answer control instants from the controller's prepared feedback law."""
+        self.worst_feedback_error = 0.0
+        """The largest difference between a law's answer and its step's own command (rotor units)."""
         self._held_message: tuple[FloatArray, bool, Any] | None = None
         """The held command's answer message, and the command array and armed state it was built for."""
         if not options.lockstep:
@@ -278,12 +293,25 @@ class AutopilotService:
         self.previous_state = state
         tic = time.perf_counter()
         self._apply_ground_control(t_us, state)
+        early = self.core.answer_from_law(t_us, state) if self._feedback else None
+        answered_wall: float | None = None
+        if early is not None:
+            # The prepared law's command leaves now; the step follows, off the answer's path.
+            frame = self.link.pack(actuator_controls_message(t_us, early, True, self.options.lockstep))
+            self.last_answer = frame
+            self.link.send_frame(frame, sender)
+            answered_wall = time.perf_counter() - tic
         stepping = (t_us, sender, state, tic)
-        outer, self._stepping = self._stepping, stepping
+        outer = (self._stepping, self._answered_early, self._standing_in)
+        self._stepping, self._answered_early, self._standing_in = (
+            stepping,
+            stepping if early is not None else None,
+            False,
+        )
         try:
             decision = self.core.on_state(t_us, state)
         finally:
-            self._stepping = outer
+            self._stepping, self._answered_early, self._standing_in = outer
         if self._answered_late is stepping:
             # The alarm answered this instant with a fallback (and the stand-in what came since):
             # the core holds what the stand-in left, not the late step's bookkeeping.
@@ -293,7 +321,12 @@ class AutopilotService:
             if swap is not None:  # only its controller: armed and reference have moved on since
                 self._apply_intent(dataclasses.replace(swap, armed=self.core.armed, reference=None))
             return
-        self._answer_control(t_us, sender, state, decision, time.perf_counter() - tic)
+        if answered_wall is not None:
+            self._answer_control(t_us, sender, state, decision, answered_wall, sent=True)
+        else:
+            self._answer_control(t_us, sender, state, decision, time.perf_counter() - tic)
+        if self._feedback:
+            self.core.prepare_next()
 
     def _held_answer(self, t_us: int) -> Any:
         """HIL_ACTUATOR_CONTROLS of the held command for the state at t_us. Nine states in ten
@@ -309,15 +342,22 @@ class AutopilotService:
         self._held_message = (held, armed, message)
         return message
 
-    def _answer_control(self, t_us: int, sender: Address, state: FloatArray, decision: Decision, wall: float) -> None:
-        """Send the answer of a control instant; then (never before) count, log, record and publish it."""
-        frame = self.link.pack(
-            actuator_controls_message(t_us, decision.rotor_command, decision.armed, self.options.lockstep)
-        )
-        self.last_answer = frame
-        self.link.send_frame(frame, sender)
+    def _answer_control(
+        self, t_us: int, sender: Address, state: FloatArray, decision: Decision, wall: float, sent: bool = False
+    ) -> None:
+        """Send the answer of a control instant (unless `sent`: the feedback law's went first);
+        then (never before) count, log, record and publish it. `wall`: state in -> answer out."""
+        if not sent:
+            frame = self.link.pack(
+                actuator_controls_message(t_us, decision.rotor_command, decision.armed, self.options.lockstep)
+            )
+            self.last_answer = frame
+            self.link.send_frame(frame, sender)
         if decision.step is not None:
             self.counters.control_steps += 1
+            if not math.isnan(decision.feedback_error):
+                self.counters.feedback_answers += 1
+                self.worst_feedback_error = max(self.worst_feedback_error, decision.feedback_error)
             if decision.step.fallback:
                 self.counters.fallbacks += 1
             if wall > self.core.sample_time_us * 1e-6:
@@ -347,7 +387,14 @@ class AutopilotService:
             return
         self._in_alarm = True
         try:
-            if self._answered_late is not stepping:
+            if self._answered_early is stepping:
+                # The law has answered this instant; the step is late only for its own history:
+                # stand in for the loop (states arriving meanwhile get the law's command, held).
+                if not self._standing_in and self._alarm is not None:
+                    self._standing_in = True
+                    self._alarm.arm(STAND_IN_PERIOD_S, STAND_IN_PERIOD_S)
+                self.poll()
+            elif self._answered_late is not stepping:
                 step = controller.expire()
                 if step is None:
                     return
@@ -411,7 +458,7 @@ class AutopilotService:
                 {
                     "time_usec": t_us,
                     "t_s": t_s,
-                    "rotor_command": np.asarray(step.rotor_command, dtype=float),
+                    "rotor_command": np.asarray(decision.rotor_command, dtype=float),
                     "subsystem_inputs": dict(step.subsystem_inputs),
                     "status": str(step.status),
                     "subsystem_status": {a: SUBSYSTEM_STATUS_CODE[s] for a, s in step.subsystem_status.items()},

@@ -556,6 +556,13 @@ class AutopilotSettings:
     never leaves late because of the solver. At most 0.9: the answer also needs its way back.
     In lockstep the simulator waits for every step, so no budget applies there (and a flight is
     the same on any machine)."""
+    feedback_law: bool = True
+    """Real time: answer a control instant from the feedback law the controller prepared after
+    its previous step (the real-time iteration's feedback phase: the predicted state's command
+    and its gain, a 4 x 12 product when the state arrives), then run the full step after the
+    answer has left, for the controller's history and as the answer's check (`quadmpc bench
+    link` compares both ways). Only controllers that offer a law (the linear MPCs) and states
+    near the prediction use it; otherwise the step answers as before. Lockstep never does."""
     realtime_priority: int = bounded(0, 0, 99)
     """Real time: the control loop's thread runs SCHED_FIFO at this priority where the OS allows it
     (Linux with CAP_SYS_NICE; elsewhere the autopilot says so once and runs as any process); 0: off,

@@ -272,6 +272,10 @@ class SubsystemEstimator:
             self._sampled[key] = (phi[:m, :m], phi[:m, m:], self._q * (interval_s / ts))
         return self._sampled[key]
 
+    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf")
+    """What an update writes for the next (the Kalman filter's own state among it): saved and
+    restored around the trial steps that prepare a feedback law (autopilot/control/linear_mpc.py)."""
+
     def reset(self) -> None:
         """Forget the estimate; the next update starts from its measurement and d = 0."""
         self._started = False
@@ -505,6 +509,9 @@ class LinearStateFilter:
         self.params = params
         """With the vehicle's parameters the z filter's prediction adds the thrust lost to tilt."""
         self.reset()
+
+    STEP_STATE = ("_last_state", "_last_sample_s", "_sampled_between")
+    """What an update writes for the next, besides the estimators' own (see SubsystemEstimator)."""
 
     def reset(self) -> None:
         for estimator in self.estimators.values():

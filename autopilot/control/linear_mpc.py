@@ -22,10 +22,14 @@ a-priori tilt error (`tilt_estimate_margin`; the derivation is in that field's d
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from autopilot.control.estimator import (
     LinearStateFilter,
@@ -33,14 +37,97 @@ from autopilot.control.estimator import (
     SubsystemEstimator,
     disturbance_input_matrix,
     filter_noise,
+    full_state_values,
     subsystem_estimator,
 )
-from autopilot.control.protocol import ControlStep, StepStatus, settled
-from autopilot.control.subsystem_mpc import SolverSettings, SubsystemMpc, SubsystemStep, design_subsystem_mpc
+from autopilot.control.protocol import ControlStep, FeedbackLaw, StepStatus, settled
+from autopilot.control.subsystem_mpc import (
+    SolverSettings,
+    SubsystemMpc,
+    SubsystemStep,
+    WorkingSet,
+    design_subsystem_mpc,
+)
 from quadmpc.config import Config
 from quadmpc.linearisation import SUBSYSTEM_SPECS, SUBSYSTEMS, SubsystemName, decompose
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import I_GAMMA, N_STATES, FloatArray, hover_trim
+
+FEEDBACK_RADIUS = full_state_values([0.05, 0.01, 0.05, 0.05])
+"""How far (rates rad/s, angles rad, velocities m/s, positions m) the measured state may be from
+the predicted one for the prepared feedback law to answer. Inside it the law's own margins decide
+(exact: the QPs' optimality conditions); the radius keeps the law away from what they leave out
+(the terminal scale lambda and the yaw's unwrapping are not affine). It is wider than what the
+link itself quantises (HIL_STATE's positions to 1e-7 deg, about 1 cm; velocities to 1 cm/s)."""
+_NO_BOUND = 1e20
+"""A margin this large is a QP row side without a bound."""
+FEEDBACK_PROBE = 1e-5
+"""The finite difference of the law's gain (state units). Inside an affine region a difference
+is exact up to rounding: 1e-16 / 1e-5 relative, answers equal to the step's to 1e-12 measured."""
+
+
+@dataclass(frozen=True)
+class QuickSubsystem:
+    """One subsystem's QP at the coming control instant, prepared: its bounds and the input's
+    part without c as affine functions of the state (value at the predicted state, gain)."""
+
+    mpc: SubsystemMpc
+    lower: FloatArray
+    lower_gain: FloatArray
+    upper: FloatArray
+    upper_gain: FloatArray
+    free: float
+    free_gain: FloatArray
+    warm: WorkingSet
+
+
+@dataclass(frozen=True)
+class LinearFeedbackLaw(FeedbackLaw):
+    """The linear MPC's law: where its active sets change, the QPs are solved at the instant with
+    everything else of the step prepared (estimator, targets and bounds are affine in the state),
+    one active-set solve per subsystem from the active set at the prediction."""
+
+    quick: tuple[QuickSubsystem, ...] = ()
+    trim: FloatArray = field(default_factory=lambda: np.zeros(0))
+    rotor_map: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+
+    def solved_command(self, dx: FloatArray) -> FloatArray | None:
+        inputs = np.zeros(len(self.quick))
+        for k, q in enumerate(self.quick):
+            free = q.free + float(q.free_gain @ dx)
+            v = q.mpc.quick_input(q.lower + q.lower_gain @ dx, q.upper + q.upper_gain @ dx, free, q.warm)
+            if v is None:
+                return None
+            inputs[k] = v
+        return self.trim + self.rotor_map @ inputs
+
+
+def _copied(value: Any) -> Any:
+    """A copy of one saved step-state value that the trial steps cannot write into."""
+    if isinstance(value, KalmanFilter):  # its attributes are rebound by predict/update, x written in place
+        kf = copy.copy(value)
+        kf.x, kf.P = value.x.copy(), value.P.copy()
+        return kf
+    if isinstance(value, dict):
+        return dict(value)
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    return value  # numbers, None, and frozen results: never written into
+
+
+def _saved_step_state(parts: list[Any]) -> list[dict[str, Any]]:
+    """Each part's STEP_STATE attributes (those it has), copied."""
+    return [{n: _copied(vars(p)[n]) for n in type(p).STEP_STATE if n in vars(p)} for p in parts]
+
+
+def _restore_step_state(parts: list[Any], saved: list[dict[str, Any]]) -> None:
+    for part, values in zip(parts, saved, strict=True):
+        for name in type(part).STEP_STATE:
+            if name in values:
+                setattr(part, name, _copied(values[name]))
+            else:
+                vars(part).pop(name, None)
+
 
 _SEVERITY: dict[str, int] = {"optimal": 0, "soft": 1, "lqr": 2, "shifted": 3, "hover": 4}
 _REFERENCE_INDEX: dict[SubsystemName, int] = {"x": 0, "y": 1, "z": 2}
@@ -48,6 +135,9 @@ _REFERENCE_INDEX: dict[SubsystemName, int] = {"x": 0, "y": 1, "z": 2}
 
 class LinearMpcController:
     """The Controller of autopilot/controller.py for `lmpc` and `offset-free`."""
+
+    STEP_STATE = ("_last_input", "_last_yaw", "last_subsystem_steps", "_next_state")
+    """What a step writes for the next, besides its filters' and MPCs' (see `prepare_feedback`)."""
 
     def __init__(self, config: Config, offset_free: bool) -> None:
         self.name = "offset-free" if offset_free else "lmpc"
@@ -166,6 +256,8 @@ class LinearMpcController:
         self._last_input: dict[SubsystemName, float] = {name: 0.0 for name in SUBSYSTEMS}
         self._last_yaw: float | None = None
         self.last_subsystem_steps: dict[SubsystemName, SubsystemStep] = {}
+        self._next_state: FloatArray | None = None
+        """The plan's prediction of the state at the next control instant (None: no plan)."""
 
     def continue_from(self, previous: object) -> bool:
         """A retune of the linear MPCs (`ContinuesFrom`): the state filter's estimates, the last
@@ -218,12 +310,13 @@ class LinearMpcController:
             target[idx] = result.target.state
             predicted[:, idx] = result.predicted_states
             planned[:, SUBSYSTEMS.index(name)] = result.predicted_inputs
+        worst = max(statuses.values(), key=lambda s: _SEVERITY[s])
         self._last_input = dict(inputs)
+        self._next_state = predicted[1].copy() if worst == "optimal" else None
         vehicle = self.config.vehicle
         # merge_inputs' u = u_s + sum_k t_k v_k as one product with the rotor combinations as columns.
         v = np.array([inputs[name] for name in SUBSYSTEMS])
         rotors = np.clip(self.u_s + self._rotor_map @ v, vehicle.rotor_min, vehicle.rotor_max)
-        worst = max(statuses.values(), key=lambda s: _SEVERITY[s])
         return ControlStep(
             rotor_command=rotors,
             status=worst,
@@ -239,6 +332,94 @@ class LinearMpcController:
             target_state=target,
             predicted_states=predicted,
             predicted_commands=np.clip(self.u_s + planned @ self._rotor_map.T, vehicle.rotor_min, vehicle.rotor_max),
+        )
+
+    def prepare_feedback(self, time_usec: int, reference: Reference) -> FeedbackLaw | None:
+        """The next control instant's command as an affine law of the state measured then (the
+        protocol's `FeedbackLaw`), expanded around the last plan's prediction of that state.
+
+        Trial steps, each from this step's state (everything a step writes is saved and restored
+        around them, so the flight's own next step is as if they never ran): one at the predicted
+        state, then four with the k-th state of every subsystem moved by FEEDBACK_PROBE at once
+        (the subsystems are separate problems: each input depends on its own states only), which
+        give the 4 x 12 gain in five steps instead of thirteen. The same differences give the
+        gain of every QP's optimality margins (`SubsystemMpc._optimality_margins`): the law
+        answers a state only where they hold, that is where its active sets are still optimal
+        and the law is the step's answer. None when there is no optimal plan to expand, with
+        samples between steps (they would change the estimate first), when a trial is not an
+        exact solve everywhere, or when a probe changed an active set (the prediction sits on the
+        border of an affine region: the full step answers there)."""
+        x0 = self._next_state
+        if x0 is None or self.takes_samples_between_steps:
+            return None
+        parts: list[Any] = [self, self.state_filter, *self.estimators.values(), *self.mpcs.values()]
+        saved = _saved_step_state(parts)
+        t_s = time_usec * 1e-6
+        for mpc in self.mpcs.values():
+            mpc.margins_wanted = True
+        try:
+            base = self.step(t_s, x0.copy(), reference)
+            at_base = {name: mpc.last_margins for name, mpc in self.mpcs.items()}
+            affine = {name: mpc.last_affine for name, mpc in self.mpcs.items()}
+            if base.status != "optimal" or any(m is None for m in [*at_base.values(), *affine.values()]):
+                return None
+            gain_v = np.zeros((len(SUBSYSTEMS), N_STATES))
+            margin_gain = {name: np.zeros((len(m[1]), N_STATES)) for name, m in at_base.items() if m is not None}
+            affine_gain = {
+                name: [np.zeros((len(a[0]), N_STATES)), np.zeros((len(a[0]), N_STATES)), np.zeros(N_STATES)]
+                for name, a in affine.items()
+                if a is not None
+            }
+            for k in range(max(len(i) for i in self._state_index.values())):
+                _restore_step_state(parts, saved)
+                x = x0.copy()
+                moved = {name: int(idx[k]) for name, idx in self._state_index.items() if k < len(idx)}
+                x[list(moved.values())] += FEEDBACK_PROBE
+                probe = self.step(t_s, x, reference)
+                for name, i in moved.items():
+                    now, then = self.mpcs[name].last_margins, at_base[name]
+                    if probe.status != "optimal" or now is None or then is None or now[0] != then[0]:
+                        return None  # a probe left the affine region: the prediction is on its border
+                    row = SUBSYSTEMS.index(name)
+                    gain_v[row, i] = (probe.subsystem_inputs[name] - base.subsystem_inputs[name]) / FEEDBACK_PROBE
+                    margin_gain[name][:, i] = (now[1] - then[1]) / FEEDBACK_PROBE
+                    probed, there = self.mpcs[name].last_affine, affine[name]
+                    assert probed is not None and there is not None  # recorded with the margins
+                    for j in range(3):
+                        affine_gain[name][j][..., i] = (probed[j] - there[j]) / FEEDBACK_PROBE
+        finally:
+            for mpc in self.mpcs.values():
+                mpc.margins_wanted = False
+            _restore_step_state(parts, saved)
+        margin = np.concatenate([m[1] for m in at_base.values() if m is not None])
+        gain = np.vstack(list(margin_gain.values()))
+        unbounded = ~(np.abs(margin) < _NO_BOUND)  # a side without a bound (+-inf, the QPs' 1e30)
+        margin[unbounded], gain[unbounded] = np.inf, 0.0
+        quick = []
+        for name in SUBSYSTEMS:
+            there, (lower_gain, upper_gain, free_gain) = affine[name], affine_gain[name]
+            warm = at_base[name]
+            assert there is not None and warm is not None  # checked above
+            lower, upper = there[0].copy(), there[1].copy()
+            for bound, bound_gain in ((lower, lower_gain), (upper, upper_gain)):
+                bound_gain[~(np.abs(bound) < _NO_BOUND)] = 0.0
+            quick.append(
+                QuickSubsystem(self.mpcs[name], lower, lower_gain, upper, upper_gain, there[2], free_gain, warm[0])
+            )
+        vehicle = self.config.vehicle
+        return LinearFeedbackLaw(
+            quick=tuple(quick),
+            trim=self.u_s.copy(),
+            rotor_map=self._rotor_map,
+            time_usec=time_usec,
+            reference=reference.as_vector(),
+            state=x0.copy(),
+            command=np.asarray(base.rotor_command, dtype=float),
+            gain=self._rotor_map @ gain_v,
+            radius=FEEDBACK_RADIUS,
+            rotor_bounds=(vehicle.rotor_min, vehicle.rotor_max),
+            margin=margin,
+            margin_gain=gain,
         )
 
     def _unwrapped_yaw(self, x: FloatArray, remember: bool = True) -> FloatArray:

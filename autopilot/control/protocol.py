@@ -14,6 +14,12 @@ state-feedback law (no solver; pure, since it may run while a step is solving) t
 flies in real time when a step runs past its budget and there is no plan left to shift. Without
 it the fallback is hover thrust.
 
+Optionally, `prepare_feedback(t_s, reference) -> FeedbackLaw | None`: the feedback phase of the
+real-time iteration scheme. Right after a step (off the answer's path) the controller prepares the
+next control instant's command as an affine law of the state it will measure then; when that state
+arrives the autopilot answers with the law at once (a 4 x 12 product) and runs the full step after
+the answer has left. Real time only, and only when the controller offers it (the linear MPCs do).
+
 A step may report, besides the command: which law it used (`status`), solver iterations and time,
 the state it acted on (`state_estimate`, with its standard deviations `estimate_std` and the
 filter's `innovation` where a state filter runs), a disturbance estimate, a target state and its
@@ -80,6 +86,80 @@ class ControlStep:
     @property
     def fallback(self) -> bool:
         return self.status != "optimal"
+
+
+MARGIN_TOLERANCE = 1e-9
+"""A `FeedbackLaw` margin this far below 0 still counts as met (a held row's multiplier or a
+slack at rounding's scale: the solvers' own tolerance is 1e-9)."""
+
+
+@dataclass(frozen=True)
+class FeedbackLaw:
+    """The command of one coming control instant as an affine law of the state measured then:
+    command + gain (x - state), for states within `radius` of `state` (per state, absolute) and
+    the reference it was prepared for. Inside the region of the state space where the controller
+    is itself affine (for a linear MPC: the same active set, no saturation) it is the step's own
+    command, to rounding; the autopilot checks every answer against the full step that follows."""
+
+    time_usec: int
+    """The control instant it is for (simulated us)."""
+    reference: FloatArray
+    """[x, y, z, yaw] it was prepared for: another reference at that instant means another law."""
+    state: FloatArray
+    """(12,) the predicted state the law is expanded around."""
+    command: FloatArray
+    """(4,) the command at `state`."""
+    gain: FloatArray
+    """(4, 12) d command / d state there."""
+    radius: FloatArray
+    """(12,) how far from `state` the law is trusted, per state (beyond: the full step answers)."""
+    rotor_bounds: tuple[float, float]
+    """A command reaching a rotor bound is the full step's to make (the clip is not affine)."""
+    margin: FloatArray
+    """(k,) the conditions under which the law is the step's answer, at `state`: all of
+    margin + margin_gain (x - state) >= 0 (for a linear MPC: its QPs' KKT conditions on the
+    active sets found at `state`: slacks of the other rows, multipliers of the held ones)."""
+    margin_gain: FloatArray
+    """(k, 12) their gain."""
+    _rows: FloatArray = field(init=False, repr=False)
+    _values: FloatArray = field(init=False, repr=False)
+    _box: tuple[int, int, int] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # Every condition as one affine row set, so that answering is one product and one min:
+        # the margins, the radius on both sides (r -/+ dx >= 0) and the rotor bounds (the
+        # command strictly inside: the clip is not affine).
+        n = len(self.state)
+        lo, hi = self.rotor_bounds
+        eye = np.eye(n)
+        rows = [self.gain, self.margin_gain, -eye, eye, self.gain, -self.gain]
+        values = [self.command, self.margin, self.radius, self.radius, self.command - lo, hi - self.command]
+        object.__setattr__(self, "_rows", np.vstack(rows))
+        object.__setattr__(self, "_values", np.concatenate(values))
+        margins = len(self.command) + len(self.margin)
+        object.__setattr__(self, "_box", (len(self.command), margins, margins + 2 * n))
+
+    def command_for(self, time_usec: int, measured_state: FloatArray, reference: FloatArray) -> FloatArray | None:
+        """The law's command for this state, or None when it does not apply here."""
+        if time_usec != self.time_usec or not np.array_equal(reference, self.reference):
+            return None
+        dx = np.asarray(measured_state, dtype=float) - self.state
+        values = self._values + self._rows @ dx
+        n_command, n_margin, n_radius = self._box
+        if values[n_command:].min() >= -MARGIN_TOLERANCE:  # NaN: False
+            return values[:n_command]
+        if not values[n_margin:n_radius].min() >= 0.0:
+            return None  # beyond the radius (or NaN)
+        command = self.solved_command(dx)  # another active set there: another affine law
+        lo, hi = self.rotor_bounds
+        if command is None or not (command.min() > lo and command.max() < hi):
+            return None
+        return command
+
+    def solved_command(self, dx: FloatArray) -> FloatArray | None:
+        """Where the margins do not hold: a controller's quicker exact answer, if it has one (the
+        linear MPC re-solves its QPs with the rest of the step prepared); here none."""
+        return None
 
 
 class Controller(Protocol):

@@ -68,6 +68,9 @@ _INF = 1e30
 _SOLVED = (osqp.SolverStatus.OSQP_SOLVED,)
 _SOFT_ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
+WorkingSet = tuple[tuple[int, ...], tuple[float, ...]]
+"""A QP's active rows and their signs (+1 held at the lower bound, -1 at the upper), comparable."""
+
 
 @dataclass(frozen=True)
 class SolverSettings:
@@ -396,7 +399,18 @@ class SubsystemMpc:
         # One product gives the whole plan: [X; U] = plan_map [dx_0; c].
         self._plan_map = np.vstack([np.hstack([Phi, Gam]), np.hstack([self._Ku_x, self._Ku_c])])
         self._plan_map_x = np.ascontiguousarray(self._plan_map[:, :n])
+        first_input = (N + 1) * n  # the plan's row of the first input (deviation from the target's)
+        self._input_row_x = self._plan_map[first_input, :n].copy()
+        self._input_row_c = self._plan_map[first_input, n:].copy()
         self._cached_bounds: tuple[FloatArray, FloatArray] | None = None
+        self.margins_wanted = False
+        """Whether a step records `last_margins` and `last_affine` (a feedback law is being prepared)."""
+        self.last_affine: tuple[FloatArray, FloatArray, float] | None = None
+        """The last recording step's QP bounds (lower, upper) and the input's part without c (the
+        target's input plus the LQR plan's first input): affine in the state, for `quick_input`."""
+        self.last_margins: tuple[WorkingSet, FloatArray] | None = None
+        """The last step's working set and optimality margins (`_optimality_margins`);
+        None when it did not record them, or its answer came from anything but an exact solve."""
         self.reset()
 
     def _osqp_settings(self) -> dict[str, Any]:
@@ -424,6 +438,22 @@ class SubsystemMpc:
         shift[start:] = np.arange(start, self._m)
         return shift
 
+    STEP_STATE = (
+        "_target_key",
+        "_target_value",
+        "_cached_target_key",
+        "_cached_bounds",
+        "_lam",
+        "_last_working_set",
+        "_last_nominal",
+        "_last_soft",
+        "_nominal_status",
+    )
+    """What a step writes for the steps after it (its caches and warm starts): saved and restored
+    around the trial steps that prepare a feedback law (autopilot/control/linear_mpc.py). The
+    solvers' workspaces are not in it: DAQP's working set is written from the warm start at every
+    solve, and OSQP is warm-started explicitly from `_last_nominal` and `_last_soft`."""
+
     def reset(self) -> None:
         """Forget warm starts."""
         self._last_working_set: tuple[IntArray, FloatArray] | None = None
@@ -437,6 +467,36 @@ class SubsystemMpc:
         """(m, N) the nominal QP's rows in c (inputs, state rows of steps 1..N, terminal rows):
         lower <= qp_rows c <= upper, for building another solver on the same QPs (the benchmark)."""
         return self._A_nom
+
+    def quick_input(self, lower: FloatArray, upper: FloatArray, free: float, warm: WorkingSet) -> float | None:
+        """The input for these QP bounds and the input's part without c (`last_affine`): one solve
+        of the active-set solver from `warm`, no target, plan or bookkeeping (the feedback law's
+        exact path when its active sets changed). None unless solved; pure but for the solver's
+        workspace, which every solve rewrites."""
+        rows, signs = warm
+        res = self._active_set.solve(lower, upper, np.asarray(rows, dtype=np.intp), np.asarray(signs, dtype=float))
+        if res.status != "solved":
+            return None
+        d = self.design
+        return min(max(free + float(self._input_row_c @ res.x), d.input_min), d.input_max)
+
+    def _optimality_margins(
+        self, lo_c: FloatArray, hi_c: FloatArray, c: FloatArray, rows: IntArray, signs: FloatArray, lam: FloatArray
+    ) -> tuple[WorkingSet, FloatArray] | None:
+        """How far this QP's answer is from changing its active set, as 2m numbers that are all
+        >= 0 exactly when (c, the working set) satisfy the KKT conditions: each row's slack to its
+        lower and to its upper bound, with the multiplier in place of the slack of a bound it is
+        held at. Inside an affine region of the MPC they are affine in the state, so a feedback law
+        can carry them (`prepare_feedback`). None where the law would not be exact: a terminal row
+        held while lambda < 1 (lambda is a minimum of the target's margins, not affine in it)."""
+        if self._lam < 1.0 and np.any(rows >= self.N + self._n_state):
+            return None
+        v = self._A_nom @ c
+        below, above = v - lo_c, hi_c - v
+        lower = signs > 0
+        below[rows[lower]] = lam[lower]
+        above[rows[~lower]] = lam[~lower]
+        return (tuple(rows.tolist()), tuple(signs.tolist())), np.concatenate([below, above])
 
     @property
     def terminal_scale(self) -> float:
@@ -533,9 +593,15 @@ class SubsystemMpc:
         details: list[str] = []
         if self._n_state:
             self._reachable_first_state_rows(lo_c, hi_c, details)
+        if self.margins_wanted:
+            self.last_affine = (lo_c.copy(), hi_c.copy(), target.input + float(self._input_row_x @ dx0))
 
+        self.last_margins = None
         if self.solver.explicit_shortcut and target.feasible and lo_c.max() <= 0.0 and hi_c.min() >= 0.0:
             self._last_working_set = None
+            if self.margins_wanted and not details:
+                held, none = np.zeros(0, dtype=np.intp), np.zeros(0)
+                self.last_margins = self._optimality_margins(lo_c, hi_c, np.zeros(self.N), held, none, none)
             return self._result(
                 target,
                 dx0,
@@ -578,6 +644,10 @@ class SubsystemMpc:
                 shifted = self._shift_map[res_as.active_rows]
                 keep = shifted >= 0
                 self._last_working_set = (shifted[keep], res_as.active_signs[keep])
+                if self.margins_wanted and not details:
+                    self.last_margins = self._optimality_margins(
+                        lo_c, hi_c, res_as.x, res_as.active_rows, res_as.active_signs, res_as.multipliers
+                    )
                 return self._result(
                     target,
                     dx0,

@@ -7,12 +7,13 @@ drives it (`arm`, `disarm`, `fly_reference`) and tests drive it in-process.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from autopilot.control.protocol import Controller, ControlStep
+from autopilot.control.protocol import Controller, ControlStep, FeedbackLaw
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import N_ROTORS, FloatArray
 
@@ -29,6 +30,9 @@ class Decision:
     step: ControlStep | None
     """The control step taken at this state (None between control instants and while disarmed)."""
     reference: Reference | None
+    feedback_error: float = math.nan
+    """The command came from the prepared feedback law (answered before the step ran): how far it
+    was from the step's own command (max over the rotors); NaN when the step answered itself."""
 
 
 class Autopilot:
@@ -49,11 +53,16 @@ class Autopilot:
         self.command = np.zeros(N_ROTORS)
         self.next_control_us: int | None = None
         self.resets = 0
+        self._law: tuple[Controller, FeedbackLaw] | None = None
+        """The feedback law prepared for the next control instant, and the controller it is of."""
+        self._answered: tuple[int, FloatArray, Reference] | None = None
+        """The control instant the law answered (time, command, reference): its step is still to run."""
 
     def arm(self) -> None:
         if not self.armed:
             self.armed = True
             self.next_control_us = None
+            self._law = None
 
     def disarm(self) -> None:
         self.armed = False
@@ -65,11 +74,13 @@ class Autopilot:
         self.reference_source = source
         self.mode = mode
         self.next_control_us = None
+        self._law = None
 
     def reset(self) -> None:
         """Forget the controller's history and the schedule (after a simulator restart)."""
         self.controller.reset()
         self.next_control_us = None
+        self._law = self._answered = None
         self.command = self.hover_command.copy() if self.armed else np.zeros(N_ROTORS)
         self.resets += 1
 
@@ -95,8 +106,49 @@ class Autopilot:
         if observe is not None and getattr(self.controller, "takes_samples_between_steps", False):
             observe(time_usec * 1e-6, measured_state)
 
+    def prepare_next(self) -> None:
+        """After a control instant's answer (real time): let the controller prepare the next
+        instant's feedback law (`prepare_feedback`, when it offers one). Anything going wrong
+        only means no law: the next step then answers itself."""
+        self._law = None
+        prepare = getattr(self.controller, "prepare_feedback", None)
+        if prepare is None or not self.armed or self.reference_source is None or self.next_control_us is None:
+            return
+        t_us = self.next_control_us
+        try:
+            law = prepare(t_us, self.reference_source(t_us * 1e-6))
+        except Exception:  # noqa: BLE001 - a plug-in's failing preparation costs its law, not the flight
+            return
+        if isinstance(law, FeedbackLaw):
+            self._law = (self.controller, law)
+
+    def answer_from_law(self, time_usec: int, measured_state: FloatArray) -> FloatArray | None:
+        """At a control instant: the prepared law's command for this state, when it applies
+        (same controller, instant and reference, the state within its radius). It is then the
+        command held from now on, and `on_state` at this time runs the step after the answer."""
+        prepared, self._law = self._law, None
+        if prepared is None or prepared[0] is not self.controller or not self.control_due(time_usec):
+            return None
+        assert self.reference_source is not None  # control_due
+        reference = self.reference_source(time_usec * 1e-6)
+        command = prepared[1].command_for(time_usec, measured_state, reference.as_vector())
+        if command is None:
+            return None
+        self.command = command
+        self.next_control_us = time_usec + self.sample_time_us
+        self._answered = (time_usec, command, reference)
+        return command
+
     def on_state(self, time_usec: int, measured_state: FloatArray) -> Decision:
         """The command to answer a state measured at time_usec (us of simulated time)."""
+        answered, self._answered = self._answered, None
+        if answered is not None and answered[0] == time_usec and self.armed:
+            # The law answered this instant: the step runs now, for the controller's own history
+            # (estimates, warm starts) and as the check of the answer; its command is not flown.
+            _, command, reference = answered
+            step = self.controller.step(time_usec * 1e-6, measured_state, reference)
+            error = float(np.max(np.abs(np.asarray(step.rotor_command, dtype=float) - command)))
+            return Decision(command, True, step, reference, feedback_error=error)
         if not self.armed or self.reference_source is None:
             return Decision(np.zeros(N_ROTORS) if not self.armed else self.command, self.armed, None, None)
         if self.next_control_us is not None and time_usec < self.next_control_us:

@@ -120,18 +120,23 @@ def _raw(link: UdpMavlinkEndpoint) -> Iterator[Address]:
 
 
 REALTIME_PRIORITY = 10
-"""The SCHED_FIFO priority of the second real-time flight (the configuration's default is off)."""
+"""The SCHED_FIFO priority of the last real-time flight (the configuration's default is off)."""
+REALTIME_FLIGHTS = (("", 0, True), ("_no_feedback_law", 0, False), ("_sched_fifo", REALTIME_PRIORITY, True))
+"""The real-time flights, each with its result keys' suffix: the defaults; the step answering
+every control instant itself (the peer of the feedback law, in the same run); SCHED_FIFO."""
 
 
 def fly_parts(
-    duration_s: float, clock: str, speed: float = 1.0, realtime_priority: int = 0
+    duration_s: float, clock: str, speed: float = 1.0, realtime_priority: int = 0, feedback_law: bool = True
 ) -> tuple[dict[str, NDArray[Any]], dict[str, NDArray[Any]]]:
     """sitl + autopilot (offset-free, MPC path) as processes, both loops at `realtime_priority`
-    (SCHED_FIFO where the OS allows it; 0: ordinary time sharing); both records as dicts of arrays."""
+    (SCHED_FIFO where the OS allows it; 0: ordinary time sharing), the autopilot answering from its
+    feedback law or not (`[autopilot] feedback_law`); both records as dicts of arrays."""
     work = Path(tempfile.mkdtemp(prefix="quadmpc-bench-link-"))
     config = work / "priority.toml"
     config.write_text(
-        f"[autopilot]\nrealtime_priority = {realtime_priority}\n[sitl]\nrealtime_priority = {realtime_priority}\n"
+        f"[autopilot]\nrealtime_priority = {realtime_priority}\nfeedback_law = {str(feedback_law).lower()}\n"
+        f"[sitl]\nrealtime_priority = {realtime_priority}\n"
     )
     common = [
         "--config",
@@ -266,8 +271,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         "unaccounted_s": loop_wall - sum(accounted.values()),
     }
     rt_duration = 5.0 if quick else 20.0
-    for suffix, priority in (("", 0), ("_sched_fifo", REALTIME_PRIORITY)):
-        s_rt, a_rt = fly_parts(rt_duration, "realtime", 1.0, priority)
+    for suffix, priority, law in REALTIME_FLIGHTS:
+        s_rt, a_rt = fly_parts(rt_duration, "realtime", 1.0, priority, law)
         result.update({f"{k}{suffix}": v for k, v in realtime_latency(s_rt, a_rt).items()})
 
     print(
@@ -296,14 +301,19 @@ def run(quick: bool = False) -> dict[str, Any]:
         + ", ".join(f"{k} {v:.2f}" for k, v in accounted.items())
         + f", rest {result['unaccounted_s']:.2f}"
     )
-    for suffix, how in (("", "time sharing (the default)"), ("_sched_fifo", f"SCHED_FIFO {REALTIME_PRIORITY}")):
+    for suffix, priority, law in REALTIME_FLIGHTS:
+        how = (f"SCHED_FIFO {priority}" if priority else "time sharing") + (
+            ", feedback law (the default)" if law else ", the step answering (no feedback law)"
+        )
         lat = result[f"realtime_latency_ms{suffix}"]
+        answers = result[f"feedback_law{suffix}"]
         print(
             f"   realtime x1, {rt_duration:.0f} s, {how}: HIL_STATE out -> actuator in p50 {lat['p50']:.2f} ms, "
             f"p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms (control instants p50 "
             f"{result[f'realtime_latency_control_instants_ms{suffix}']['p50']:.2f} p99 "
             f"{result[f'realtime_latency_control_instants_ms{suffix}']['p99']:.2f} ms, held-command states p99 "
-            f"{result[f'realtime_latency_held_command_ms{suffix}']['p99']:.2f} ms)"
+            f"{result[f'realtime_latency_held_command_ms{suffix}']['p99']:.2f} ms); law answers "
+            f"{answers['answers']} of {answers['control_steps']}, worst {answers['worst_error']:.1e} off the step"
         )
     return result
 
@@ -339,6 +349,18 @@ def realtime_latency(
             "p50": float(np.percentile(hold, 50)),
             "p99": float(np.percentile(hold, 99)),
         },
+        "feedback_law": feedback_law_answers(autopilot_record),
+    }
+
+
+def feedback_law_answers(autopilot_record: dict[str, NDArray[Any]]) -> dict[str, Any]:
+    """How many control instants the feedback law answered, and its worst difference from the step."""
+    error = np.asarray(autopilot_record.get("feedback_error", np.zeros(0)), dtype=float)
+    used = error[np.isfinite(error)]
+    return {
+        "control_steps": int(len(autopilot_record["time_usec"])),
+        "answers": int(len(used)),
+        "worst_error": float(used.max()) if len(used) else 0.0,
     }
 
 

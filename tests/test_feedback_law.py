@@ -1,0 +1,205 @@
+"""The feedback law: a control instant answered from what the controller prepared after its last
+step, checked against the full step that runs after the answer.
+
+The independent answer is the controller's own full step at the same state: the law must equal it
+(to rounding) wherever it answers, preparing it must leave the controller's flight unchanged to
+the bit, and it must refuse states it cannot answer exactly. Over the real processes the record's
+`feedback_error` (law minus step, computed by the autopilot) says the same for a real-time flight.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.control.linear_mpc import make_lmpc, make_offset_free
+from autopilot.control.protocol import FeedbackLaw
+from autopilot.flight.core import Autopilot
+from quadmpc.config import Config, config_from_dict
+from quadmpc.integration import rk4_steps
+from quadmpc.scenarios import make_scenario
+from quadmpc.vehicle import ExternalLoads, dynamics, hover_trim
+
+ROOT = Path(__file__).resolve().parent.parent
+TS_US = 200_000
+
+
+def _fly(config: Config, prepare: bool, measure=lambda x, k: x, steps: int = 120):
+    """The offset-free MPC on the nonlinear plant under the course's rotor bias along the "MPC"
+    path, states as `measure` gives them; with `prepare`, a law prepared after every step and
+    tried on the next state before the step. (commands, [(law command, step command)], laws)."""
+    scenario = make_scenario("mpc-path", config)
+    controller = make_offset_free(config)
+    loads = ExternalLoads(rotor_bias=-0.1)
+    x = np.zeros(12)
+    commands, pairs, prepared = [], [], 0
+    law: FeedbackLaw | None = None
+    for k in range(steps):
+        t_us = k * TS_US
+        y = measure(x, k)
+        reference = scenario.reference(t_us * 1e-6)
+        answer = None if law is None else law.command_for(t_us, y, reference.as_vector())
+        step = controller.step(t_us * 1e-6, y, reference)
+        if answer is not None:
+            pairs.append((answer, step.rotor_command))
+        commands.append(step.rotor_command)
+        if prepare:
+            law = controller.prepare_feedback(t_us + TS_US, scenario.reference((t_us + TS_US) * 1e-6))
+            prepared += law is not None
+        x = rk4_steps(lambda s, v: dynamics(config.vehicle, s, v, loads), x, step.rotor_command, 0.2, 10)
+    return np.array(commands), pairs, prepared
+
+
+def test_preparing_laws_leaves_the_flight_unchanged_to_the_bit():
+    """Five trial steps before every step, and yet every step's command is what it is without them:
+    everything a step writes for the next is saved and restored around the trials."""
+    config = Config()
+    plain, _, _ = _fly(config, prepare=False)
+    with_laws, _, prepared = _fly(config, prepare=True)
+    assert prepared > 100
+    assert np.array_equal(plain, with_laws)
+
+
+def test_the_law_is_the_step_where_it_answers():
+    """On the path with states quantised as HIL_STATE carries them (float32) and a measurement
+    error of 3 mm / 3 mm/s, so that active sets do change between prediction and measurement:
+    wherever the law answers (by its margins, or by its prepared QPs) it is the step's command."""
+    config = Config()
+    rng = np.random.default_rng(7)
+
+    def measured(x, k):
+        y = x.astype(np.float32).astype(float)
+        y[6:] += rng.normal(0.0, 3e-3, 6)
+        return y
+
+    _, pairs, _ = _fly(config, prepare=True, measure=measured)
+    assert len(pairs) > 100
+    worst = max(float(np.max(np.abs(a - b))) for a, b in pairs)
+    assert worst < 1e-9
+
+
+def test_the_law_refuses_what_it_cannot_answer_exactly():
+    config = Config()
+    scenario = make_scenario("mpc-path", config)
+    controller = make_offset_free(config)
+    x = np.zeros(12)
+    reference = scenario.reference(0.0)
+    controller.step(0.0, x, reference)
+    law = controller.prepare_feedback(TS_US, scenario.reference(TS_US * 1e-6))
+    assert law is not None
+    here, ref = law.state.copy(), law.reference
+    assert law.command_for(TS_US, here, ref) is not None
+    assert law.command_for(TS_US + 1, here, ref) is None  # another instant
+    assert law.command_for(TS_US, here, ref + np.array([0.0, 0.0, 0.1, 0.0])) is None  # another reference
+    far = here.copy()
+    far[9] += 0.06  # 6 cm: beyond the radius
+    assert law.command_for(TS_US, far, ref) is None
+    nan = here.copy()
+    nan[0] = math.nan
+    assert law.command_for(TS_US, nan, ref) is None
+    # Samples between steps (measurement noise on) change the estimate before the step: no law.
+    noisy = config_from_dict({"noise": {"position_m": 0.02}})
+    filtered = make_offset_free(noisy)
+    filtered.step(0.0, x, reference)
+    assert filtered.prepare_feedback(TS_US, scenario.reference(TS_US * 1e-6)) is None
+
+
+def test_lmpc_without_the_bias_model_answers_far_from_its_prediction_with_the_step():
+    """lmpc predicts without the rotor bias: the measured state is centimetres below the
+    prediction, and the law leaves those instants to the step rather than extrapolate."""
+    config = Config()
+    controller = make_lmpc(config)
+    scenario = make_scenario("hover", config)
+    loads = ExternalLoads(rotor_bias=-0.1)
+    x = np.zeros(12)
+    x[11] = 1.0
+    answered = 0
+    law = None
+    for k in range(20):
+        t_us = k * TS_US
+        reference = scenario.reference(t_us * 1e-6)
+        if law is not None and law.command_for(t_us, x, reference.as_vector()) is not None:
+            answered += 1
+        step = controller.step(t_us * 1e-6, x, reference)
+        law = controller.prepare_feedback(t_us + TS_US, scenario.reference((t_us + TS_US) * 1e-6))
+        x = rk4_steps(lambda s, v: dynamics(config.vehicle, s, v, loads), x, step.rotor_command, 0.2, 10)
+    assert answered == 0
+
+
+def test_the_core_flies_the_law_and_checks_it_against_the_step():
+    config = Config()
+    scenario = make_scenario("mpc-path", config)
+    core = Autopilot(make_offset_free(config), config.autopilot.sample_time_s, hover_trim(config.vehicle))
+    core.arm()
+    core.fly_reference(scenario.reference)
+    x = np.zeros(12)
+    first = core.on_state(0, x)
+    assert core.answer_from_law(0, x) is None  # nothing prepared yet
+    core.prepare_next()
+    assert first.step is not None
+    predicted = np.asarray(first.step.predicted_states)[1]
+    command = core.answer_from_law(TS_US, predicted)
+    assert command is not None
+    assert np.array_equal(core.held_command(), command)
+    assert not core.control_due(TS_US + 20_000)  # held until the next instant, as a step's command
+    decision = core.on_state(TS_US, predicted)
+    assert decision.step is not None and np.array_equal(decision.rotor_command, command)
+    assert decision.feedback_error < 1e-9
+    assert np.max(np.abs(decision.step.rotor_command - command)) == pytest.approx(decision.feedback_error)
+    # A new reference (a mode change) drops the law prepared for the old one.
+    core.prepare_next()
+    core.fly_reference(make_scenario("hover", config).reference)
+    assert core.answer_from_law(2 * TS_US, predicted) is None
+
+
+@pytest.mark.slow
+def test_realtime_flight_answers_from_the_law_and_every_answer_is_the_step(tmp_path: Path) -> None:
+    """sitl and autopilot as processes over UDP, 10 s of the path in real time: most control
+    instants are answered by the law, and each of those answers equals its step's command
+    (the autopilot's record); with `feedback_law = false` none is."""
+    for law in (True, False):
+        work = tmp_path / str(law)
+        work.mkdir()
+        config = work / "c.toml"
+        config.write_text(f"[autopilot]\nfeedback_law = {str(law).lower()}\n")
+        common = ["--config", str(config), "--scenario", "mpc-path", "--controller", "offset-free"]
+        common += ["--duration", "10", "--clock", "realtime", "--speed", "1", "--no-telemetry"]
+        sitl = subprocess.Popen(
+            [sys.executable, "-m", "sitl", "--sim-port", "0", *common],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            cwd=ROOT,
+        )
+        assert sitl.stdout is not None
+        port = re.search(r"udp:127\.0\.0\.1:(\d+)", sitl.stdout.readline())
+        assert port is not None
+        autopilot = subprocess.Popen(
+            [sys.executable, "-m", "autopilot", "--sim-port", port.group(1), *common]
+            + ["--record", str(work / "a.npz")],
+            stderr=subprocess.DEVNULL,
+            cwd=ROOT,
+        )
+        try:
+            assert sitl.wait(120) == 0
+        finally:
+            autopilot.send_signal(signal.SIGTERM)
+            autopilot.wait(30)
+            sitl.kill()
+        with np.load(work / "a.npz") as record:
+            error = np.asarray(record["feedback_error"], dtype=float)
+            steps = len(record["time_usec"])
+        used = error[np.isfinite(error)]
+        assert steps >= 45
+        if law:
+            assert len(used) >= steps // 2, f"{len(used)} of {steps}"
+            assert used.max() < 1e-9
+        else:
+            assert len(used) == 0
