@@ -45,6 +45,9 @@ SILENT_STATUS_PERIOD_S = 1.0
 """With no state arriving, the status topic is still published this often (link_ok false)."""
 FAULTS_LOGGED = 5
 """The first few controller faults are logged with their reason; the rest are counted."""
+FEEDBACK_MISMATCH = 1e-6
+"""A feedback law's answer further than this from its step's command (rotor units, max over the
+rotors) is counted and logged: the law is exact where it answers, so this would be a defect."""
 STAND_IN_PERIOD_S = 0.0005
 """While a late step still solves, the alarm handler looks for states to answer this often (s)."""
 
@@ -71,6 +74,8 @@ class AutopilotCounters:
     """Steps where the controller raised or returned an unusable command: hover flown instead."""
     feedback_answers: int = 0
     """Real time: control instants answered by the prepared feedback law before their step ran."""
+    feedback_mismatches: int = 0
+    """Of those, answers the step that followed disagreed with by more than FEEDBACK_MISMATCH."""
 
 
 @dataclass
@@ -211,8 +216,6 @@ class AutopilotService:
         """The control instant the feedback law has answered, while its step runs."""
         self._feedback = not options.lockstep and config.autopilot.feedback_law
         """Real time: answer control instants from the controller's prepared feedback law."""
-        self.worst_feedback_error = 0.0
-        """The largest difference between a law's answer and its step's own command (rotor units)."""
         self._held_message: tuple[FloatArray, bool, Any] | None = None
         """The held command's answer message, and the command array and armed state it was built for."""
         if not options.lockstep:
@@ -357,7 +360,13 @@ class AutopilotService:
             self.counters.control_steps += 1
             if not math.isnan(decision.feedback_error):
                 self.counters.feedback_answers += 1
-                self.worst_feedback_error = max(self.worst_feedback_error, decision.feedback_error)
+                if decision.feedback_error > FEEDBACK_MISMATCH:
+                    self.counters.feedback_mismatches += 1
+                    if self.counters.feedback_mismatches <= FAULTS_LOGGED:
+                        self.log(
+                            f"t = {t_us * 1e-6:.3f} s: the feedback law's answer was"
+                            f" {decision.feedback_error:.3g} off its step's command"
+                        )
             if decision.step.fallback:
                 self.counters.fallbacks += 1
             if wall > self.core.sample_time_us * 1e-6:

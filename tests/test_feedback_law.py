@@ -70,7 +70,9 @@ def test_preparing_laws_leaves_the_flight_unchanged_to_the_bit():
 def test_the_law_is_the_step_where_it_answers():
     """On the path with states quantised as HIL_STATE carries them (float32) and a measurement
     error of 3 mm / 3 mm/s, so that active sets do change between prediction and measurement:
-    wherever the law answers (by its margins, or by its prepared QPs) it is the step's command."""
+    wherever the law answers (by its margins, or by its prepared QPs) it is the step's command:
+    to rounding by its margins, to the solver's tolerance where a QP had to be widened by its
+    feasibility tolerance (the autopilot counts more than 1e-6 as a mismatch)."""
     config = Config()
     rng = np.random.default_rng(7)
 
@@ -81,8 +83,9 @@ def test_the_law_is_the_step_where_it_answers():
 
     _, pairs, _ = _fly(config, prepare=True, measure=measured)
     assert len(pairs) > 100
-    worst = max(float(np.max(np.abs(a - b))) for a, b in pairs)
-    assert worst < 1e-9
+    errors = np.array([float(np.max(np.abs(a - b))) for a, b in pairs])
+    assert errors.max() < 1e-7
+    assert np.median(errors) < 1e-12
 
 
 def test_the_law_refuses_what_it_cannot_answer_exactly():
@@ -160,46 +163,37 @@ def test_the_core_flies_the_law_and_checks_it_against_the_step():
 
 
 @pytest.mark.slow
-def test_realtime_flight_answers_from_the_law_and_every_answer_is_the_step(tmp_path: Path) -> None:
-    """sitl and autopilot as processes over UDP, 10 s of the path in real time: most control
-    instants are answered by the law, and each of those answers equals its step's command
-    (the autopilot's record); with `feedback_law = false` none is."""
-    for law in (True, False):
-        work = tmp_path / str(law)
-        work.mkdir()
-        config = work / "c.toml"
-        config.write_text(f"[autopilot]\nfeedback_law = {str(law).lower()}\n")
-        common = ["--config", str(config), "--scenario", "mpc-path", "--controller", "offset-free"]
-        common += ["--duration", "10", "--clock", "realtime", "--speed", "1", "--no-telemetry"]
-        sitl = subprocess.Popen(
-            [sys.executable, "-m", "sitl", "--sim-port", "0", *common],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            cwd=ROOT,
-        )
-        assert sitl.stdout is not None
-        port = re.search(r"udp:127\.0\.0\.1:(\d+)", sitl.stdout.readline())
-        assert port is not None
-        autopilot = subprocess.Popen(
-            [sys.executable, "-m", "autopilot", "--sim-port", port.group(1), *common]
-            + ["--record", str(work / "a.npz")],
-            stderr=subprocess.DEVNULL,
-            cwd=ROOT,
-        )
-        try:
-            assert sitl.wait(120) == 0
-        finally:
-            autopilot.send_signal(signal.SIGTERM)
-            autopilot.wait(30)
-            sitl.kill()
-        with np.load(work / "a.npz") as record:
-            error = np.asarray(record["feedback_error"], dtype=float)
-            steps = len(record["time_usec"])
-        used = error[np.isfinite(error)]
-        assert steps >= 45
-        if law:
-            assert len(used) >= steps // 2, f"{len(used)} of {steps}"
-            assert used.max() < 1e-9
-        else:
-            assert len(used) == 0
+def test_realtime_flight_with_the_law_off_answers_every_instant_with_the_step(tmp_path: Path) -> None:
+    """`[autopilot] feedback_law = false`: sitl and autopilot as processes over UDP, 4 s of the path
+    in real time, and no control instant is answered by a law (the record's `feedback_error` is
+    NaN throughout). With the law on (the default) the real-time path flight of
+    tests/test_sitl_autopilot.py checks its answers against their steps."""
+    config = tmp_path / "c.toml"
+    config.write_text("[autopilot]\nfeedback_law = false\n")
+    common = ["--config", str(config), "--scenario", "mpc-path", "--controller", "offset-free"]
+    common += ["--duration", "4", "--clock", "realtime", "--speed", "1", "--no-telemetry"]
+    sitl = subprocess.Popen(
+        [sys.executable, "-m", "sitl", "--sim-port", "0", *common],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+    )
+    assert sitl.stdout is not None
+    port = re.search(r"udp:127\.0\.0\.1:(\d+)", sitl.stdout.readline())
+    assert port is not None
+    autopilot = subprocess.Popen(
+        [sys.executable, "-m", "autopilot", "--sim-port", port.group(1), *common, "--record", str(tmp_path / "a.npz")],
+        stderr=subprocess.DEVNULL,
+        cwd=ROOT,
+    )
+    try:
+        assert sitl.wait(120) == 0
+    finally:
+        autopilot.send_signal(signal.SIGTERM)
+        autopilot.wait(30)
+        sitl.kill()
+    with np.load(tmp_path / "a.npz") as record:
+        error = np.asarray(record["feedback_error"], dtype=float)
+        steps = len(record["time_usec"])
+    assert steps >= 18 and not np.isfinite(error).any()

@@ -108,11 +108,12 @@ class Session:
         *_, (_, p, v) = self.states_for(sim_s)
         return p, v
 
-    def watch_hold(self, position: np.ndarray, velocity: np.ndarray, watch_s: float = 20.0) -> float:
+    def watch_hold(self, position: np.ndarray, velocity: np.ndarray, watch_s: float = 13.0) -> float:
         """After a Hold commanded at `position` (read just before, with `velocity`): the vehicle
         goes no farther past it than the braking bound, and ends stopped there (within one
         telemetry period at that speed plus 0.1 m of settling) over the last 3 of `watch_s`
-        simulated seconds. How far past it went."""
+        simulated seconds. How far past it went. (From 1 m/s it has settled by 8.3-8.8 s, measured:
+        13 s leaves the last 3 s of the watch at least 1 s after it.)"""
         speed = float(np.linalg.norm(velocity[:2]))
         direction = velocity[:2] / speed if speed > 0.05 else np.zeros(2)
         bound = braking_bound_m(speed)

@@ -83,8 +83,11 @@ class Hover:
         off = float(np.linalg.norm(self.position() - self.point))
         assert off < HOVER_TOLERANCE_M, f"{what}: {off:.2f} m off the hover point\n{self.vehicle.logs()[-3000:]}"
 
-    def param_set(self, name: str, value: float, timeout_s: float = 15.0) -> tuple[float, list[str]]:
-        """PARAM_SET; the value the vehicle answers with and the STATUSTEXTs around the answer."""
+    def param_set(
+        self, name: str, value: float, timeout_s: float = 15.0, trailing_s: float = 0.3
+    ) -> tuple[float, list[str]]:
+        """PARAM_SET; the value the vehicle answers with and the STATUSTEXTs around the answer
+        (those within `trailing_s` after it too: 0 when the texts are not read)."""
         self.client.drain()
         self.client.mav.param_set_send(1, 1, name.encode(), value, m.MAV_PARAM_TYPE_REAL32)
         texts: list[str] = []
@@ -98,7 +101,7 @@ class Hover:
             elif message.param_id == name:
                 answer = float(message.param_value)
         # Why (refused) or "rebuilt" (accepted) follows the answer at once.
-        while (message := self.client.wait("STATUSTEXT", 0.3)) is not None:
+        while trailing_s > 0 and (message := self.client.wait("STATUSTEXT", trailing_s)) is not None:
             texts.append(message.text)
         return answer, texts
 
@@ -230,7 +233,7 @@ def test_any_param_set_leaves_the_autopilot_running_and_the_vehicle_hovering(hov
     # still in flight from the previous example may come first: ask again until the default is
     # the value in force (three tries).
     for _ in range(3):
-        restored, _ = hover.param_set(name, default)
+        restored, _ = hover.param_set(name, default, trailing_s=0.0)
         if restored == f32(default):
             break
     assert restored == f32(default), (name, restored)

@@ -424,15 +424,21 @@ def realtime_flight(tmp_path: Path, speed: float, duration: float) -> dict[str, 
 
 
 @pytest.mark.slow
-def test_realtime_at_speed_1_keeps_every_deadline_over_the_40_s_path(tmp_path: Path) -> None:
-    c = realtime_flight(tmp_path, 1.0, 40.0)
-    assert c["states_sent"] == 2000 and c["esc_timeouts"] == 0
+def test_realtime_at_speed_1_keeps_every_deadline_over_the_first_24_s_of_the_path(tmp_path: Path) -> None:
+    """The path's first 24 s: the climb, the "M" with its corners (where the steps are longest)."""
+    c = realtime_flight(tmp_path, 1.0, 24.0)
+    assert c["states_sent"] == 1200 and c["esc_timeouts"] == 0
     # The autopilot's own account: once it has read a state, no answer left later than Ts (the
     # step budget answers on time whatever the solver does). This does not depend on the load.
     assert c["autopilot_deadline_misses"] == 0
+    # Most control instants were answered by the feedback law prepared after the step before (the
+    # default in real time), and every one of those answers was its step's own command (the full
+    # step that ran after it counts an answer more than 1e-6 off as a mismatch).
+    assert c["autopilot_feedback_answers"] >= 60, c
+    assert c["autopilot_feedback_mismatches"] == 0
     # Seen from the simulator, a control answer can also be late because the OS did not run the
     # autopilot for Ts (200 ms) on a 2-core machine shared with other work (measured 0 on a quiet
     # machine, up to 3 of the 200 instants with five other test processes running): a property of
     # the machine's load, not of the code, so it is reported here and measured by `quadmpc bench
     # link` (HIL_STATE out to actuator in), not asserted.
-    print(f"control deadline misses seen by the simulator: {c['control_deadline_misses']} of 200")
+    print(f"control deadline misses seen by the simulator: {c['control_deadline_misses']} of 120")

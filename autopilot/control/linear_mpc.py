@@ -345,10 +345,11 @@ class LinearMpcController:
         give the 4 x 12 gain in five steps instead of thirteen. The same differences give the
         gain of every QP's optimality margins (`SubsystemMpc._optimality_margins`): the law
         answers a state only where they hold, that is where its active sets are still optimal
-        and the law is the step's answer. None when there is no optimal plan to expand, with
-        samples between steps (they would change the estimate first), when a trial is not an
-        exact solve everywhere, or when a probe changed an active set (the prediction sits on the
-        border of an affine region: the full step answers there)."""
+        and the law is the step's answer; elsewhere (and everywhere when a probe changed an active
+        set: the prediction sits on the border of an affine region) it re-solves the QPs with
+        their bounds prepared, which are affine in the state whatever the active set. None when
+        there is no optimal plan to expand, with samples between steps (they would change the
+        estimate first), or when a trial is not an exact solve everywhere."""
         x0 = self._next_state
         if x0 is None or self.takes_samples_between_steps:
             return None
@@ -363,6 +364,7 @@ class LinearMpcController:
             affine = {name: mpc.last_affine for name, mpc in self.mpcs.items()}
             if base.status != "optimal" or any(m is None for m in [*at_base.values(), *affine.values()]):
                 return None
+            on_border = False
             gain_v = np.zeros((len(SUBSYSTEMS), N_STATES))
             margin_gain = {name: np.zeros((len(m[1]), N_STATES)) for name, m in at_base.items() if m is not None}
             affine_gain = {
@@ -376,25 +378,38 @@ class LinearMpcController:
                 moved = {name: int(idx[k]) for name, idx in self._state_index.items() if k < len(idx)}
                 x[list(moved.values())] += FEEDBACK_PROBE
                 probe = self.step(t_s, x, reference)
+                if probe.status != "optimal":
+                    return None  # a probe's QP is not solved exactly: too near infeasibility
                 for name, i in moved.items():
-                    now, then = self.mpcs[name].last_margins, at_base[name]
-                    if probe.status != "optimal" or now is None or then is None or now[0] != then[0]:
-                        return None  # a probe left the affine region: the prediction is on its border
-                    row = SUBSYSTEMS.index(name)
-                    gain_v[row, i] = (probe.subsystem_inputs[name] - base.subsystem_inputs[name]) / FEEDBACK_PROBE
-                    margin_gain[name][:, i] = (now[1] - then[1]) / FEEDBACK_PROBE
-                    probed, there = self.mpcs[name].last_affine, affine[name]
-                    assert probed is not None and there is not None  # recorded with the margins
+                    mpc = self.mpcs[name]
+                    now, then = mpc.last_margins, at_base[name]
+                    probed, there = mpc.last_affine, affine[name]
+                    if now is None or probed is None or then is None or there is None:
+                        return None
+                    # The QP's bounds and the input's free part are affine in the state whatever the
+                    # active set; the law's gain and margins only inside one affine region.
                     for j in range(3):
                         affine_gain[name][j][..., i] = (probed[j] - there[j]) / FEEDBACK_PROBE
+                    if now[0] != then[0] or now[1].shape != then[1].shape:
+                        on_border = True  # a probe left the region: the prediction is on its border
+                        continue
+                    row = SUBSYSTEMS.index(name)
+                    gain_v[row, i] = (probe.subsystem_inputs[name] - base.subsystem_inputs[name]) / FEEDBACK_PROBE
+                    with np.errstate(invalid="ignore"):  # inf - inf: a side without a bound, set below
+                        margin_gain[name][:, i] = (now[1] - then[1]) / FEEDBACK_PROBE
         finally:
             for mpc in self.mpcs.values():
                 mpc.margins_wanted = False
             _restore_step_state(parts, saved)
-        margin = np.concatenate([m[1] for m in at_base.values() if m is not None])
-        gain = np.vstack(list(margin_gain.values()))
-        unbounded = ~(np.abs(margin) < _NO_BOUND)  # a side without a bound (+-inf, the QPs' 1e30)
-        margin[unbounded], gain[unbounded] = np.inf, 0.0
+        if on_border:
+            # The affine law would be exact on one side only: every state gets the QPs re-solved.
+            margin, gain = np.array([-np.inf]), np.zeros((1, N_STATES))
+        else:
+            margin = np.concatenate([m[1] for m in at_base.values() if m is not None])
+            gain = np.vstack(list(margin_gain.values()))
+            gain[~np.isfinite(gain)] = 0.0  # a never-met margin (-inf) stays never met
+            unbounded = margin > _NO_BOUND  # a side without a bound (inf, the QPs' 1e30): always met
+            margin[unbounded], gain[unbounded] = np.inf, 0.0
         quick = []
         for name in SUBSYSTEMS:
             there, (lower_gain, upper_gain, free_gain) = affine[name], affine_gain[name]

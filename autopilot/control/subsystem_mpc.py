@@ -473,30 +473,45 @@ class SubsystemMpc:
         of the active-set solver from `warm`, no target, plan or bookkeeping (the feedback law's
         exact path when its active sets changed). None unless solved; pure but for the solver's
         workspace, which every solve rewrites."""
-        rows, signs = warm
-        res = self._active_set.solve(lower, upper, np.asarray(rows, dtype=np.intp), np.asarray(signs, dtype=float))
+        rows, signs = np.asarray(warm[0], dtype=np.intp), np.asarray(warm[1], dtype=float)
+        res = self._active_set.solve(lower, upper, rows, signs)
+        tolerance = self.solver.active_set_feasibility_tol
+        if res.status == "infeasible" and tolerance > 0.0:
+            # As the step: infeasible by a rounding quantum, widened by as little as that.
+            widen = self._widening * tolerance
+            res = self._active_set.solve(lower - widen, upper + widen, rows, signs)
         if res.status != "solved":
             return None
         d = self.design
         return min(max(free + float(self._input_row_c @ res.x), d.input_min), d.input_max)
 
     def _optimality_margins(
-        self, lo_c: FloatArray, hi_c: FloatArray, c: FloatArray, rows: IntArray, signs: FloatArray, lam: FloatArray
-    ) -> tuple[WorkingSet, FloatArray] | None:
-        """How far this QP's answer is from changing its active set, as 2m numbers that are all
+        self,
+        lo_c: FloatArray,
+        hi_c: FloatArray,
+        c: FloatArray,
+        rows: IntArray,
+        signs: FloatArray,
+        lam: FloatArray,
+        adjusted: bool,
+    ) -> tuple[WorkingSet, FloatArray]:
+        """The working set, and how far this QP's answer is from changing its active set, as 2m numbers that are all
         >= 0 exactly when (c, the working set) satisfy the KKT conditions: each row's slack to its
         lower and to its upper bound, with the multiplier in place of the slack of a bound it is
         held at. Inside an affine region of the MPC they are affine in the state, so a feedback law
-        can carry them (`prepare_feedback`). None where the law would not be exact: a terminal row
-        held while lambda < 1 (lambda is a minimum of the target's margins, not affine in it)."""
-        if self._lam < 1.0 and np.any(rows >= self.N + self._n_state):
-            return None
+        can carry them (`prepare_feedback`). A margin of -inf where the law would not be exact: a
+        terminal row held while lambda < 1 (lambda is a minimum of the target's margins, not
+        affine in it), and where the step `adjusted` its bounds (a step-1 bound out of reach, a
+        QP widened by its feasibility tolerance: not affine either)."""
+        working_set = (tuple(rows.tolist()), tuple(signs.tolist()))
+        if adjusted or (self._lam < 1.0 and np.any(rows >= self.N + self._n_state)):
+            return working_set, np.array([-np.inf])  # never met: the QP is re-solved there
         v = self._A_nom @ c
         below, above = v - lo_c, hi_c - v
         lower = signs > 0
         below[rows[lower]] = lam[lower]
         above[rows[~lower]] = lam[~lower]
-        return (tuple(rows.tolist()), tuple(signs.tolist())), np.concatenate([below, above])
+        return working_set, np.concatenate([below, above])
 
     @property
     def terminal_scale(self) -> float:
@@ -599,9 +614,11 @@ class SubsystemMpc:
         self.last_margins = None
         if self.solver.explicit_shortcut and target.feasible and lo_c.max() <= 0.0 and hi_c.min() >= 0.0:
             self._last_working_set = None
-            if self.margins_wanted and not details:
+            if self.margins_wanted:
                 held, none = np.zeros(0, dtype=np.intp), np.zeros(0)
-                self.last_margins = self._optimality_margins(lo_c, hi_c, np.zeros(self.N), held, none, none)
+                self.last_margins = self._optimality_margins(
+                    lo_c, hi_c, np.zeros(self.N), held, none, none, bool(details)
+                )
             return self._result(
                 target,
                 dx0,
@@ -644,9 +661,15 @@ class SubsystemMpc:
                 shifted = self._shift_map[res_as.active_rows]
                 keep = shifted >= 0
                 self._last_working_set = (shifted[keep], res_as.active_signs[keep])
-                if self.margins_wanted and not details:
+                if self.margins_wanted:
                     self.last_margins = self._optimality_margins(
-                        lo_c, hi_c, res_as.x, res_as.active_rows, res_as.active_signs, res_as.multipliers
+                        lo_c,
+                        hi_c,
+                        res_as.x,
+                        res_as.active_rows,
+                        res_as.active_signs,
+                        res_as.multipliers,
+                        bool(details),
                     )
                 return self._result(
                     target,
