@@ -215,6 +215,7 @@ class AutopilotService:
         self._answered_early: tuple[int, Address, FloatArray, float] | None = None
         """The control instant the feedback law has answered, while its step runs."""
         self._feedback = not options.lockstep and config.autopilot.feedback_law
+        self._grace_s = 0.0 if options.lockstep else config.autopilot.answer_grace_s
         """Real time: answer control instants from the controller's prepared feedback law."""
         self._held_message: tuple[FloatArray, bool, Any] | None = None
         """The held command's answer message, and the command array and armed state it was built for."""
@@ -304,6 +305,7 @@ class AutopilotService:
             self.last_answer = frame
             self.link.send_frame(frame, sender)
             answered_wall = time.perf_counter() - tic
+            self._give_way()
         stepping = (t_us, sender, state, tic)
         outer = (self._stepping, self._answered_early, self._standing_in)
         self._stepping, self._answered_early, self._standing_in = (
@@ -356,6 +358,7 @@ class AutopilotService:
             )
             self.last_answer = frame
             self.link.send_frame(frame, sender)
+            self._give_way()
         if decision.step is not None:
             self.counters.control_steps += 1
             if not math.isnan(decision.feedback_error):
@@ -381,6 +384,13 @@ class AutopilotService:
             self.record.add(t_us, state, decision, wall)
             self._publish(t_us, state, decision, wall)
         self._after_answer()
+
+    def _give_way(self) -> None:
+        """Real time: a control instant's answer has left; its receiver reads it before the
+        autopilot goes on with the work that follows (`[autopilot] answer_grace_s`). Not from
+        the alarm's handler: a late step is waiting below it, and states may be arriving."""
+        if self._grace_s > 0.0 and not self._in_alarm:
+            time.sleep(self._grace_s)
 
     def _after_answer(self) -> None:
         """The answer has left and its bookkeeping is done: the ground-control links' turn."""

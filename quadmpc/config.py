@@ -563,6 +563,15 @@ class AutopilotSettings:
     answer has left, for the controller's history and as the answer's check (`quadmpc bench
     link` compares both ways). Only controllers that offer a law (the linear MPCs) and states
     near the prediction use it; otherwise the step answers as before. Lockstep never does."""
+    answer_grace_s: float = bounded(0.001, 0.0, 0.01)
+    """Real time: after a control instant's answer has left, the autopilot waits this long before
+    the work that follows it (the step after a feedback law's answer, the record, telemetry, the
+    next law). On a machine where the simulator shares the autopilot's CPU or core (a 2-vCPU VM's
+    hyperthreads; the kernel also wakes the receiver on the sender's CPU), work right after the
+    send slows the simulator reading the answer: `quadmpc bench link` measured the control
+    instants' p99 at 2.3-2.6 ms with 1 ms against 5.4-6.6 ms with none in the same runs. The
+    next state is a state period away (20 ms at 50 Hz), so nothing waits for it. [0, 10 ms]; 0:
+    no wait. Lockstep never waits (the simulator is waiting for the autopilot there)."""
     realtime_priority: int = bounded(0, 0, 99)
     """Real time: the control loop's thread runs SCHED_FIFO at this priority where the OS allows it
     (Linux with CAP_SYS_NICE; elsewhere the autopilot says so once and runs as any process); 0: off,

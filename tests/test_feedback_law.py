@@ -24,7 +24,7 @@ from autopilot.control.protocol import FeedbackLaw
 from autopilot.flight.core import Autopilot
 from quadmpc.config import Config, config_from_dict
 from quadmpc.integration import rk4_steps
-from quadmpc.scenarios import make_scenario
+from quadmpc.scenarios import Reference, make_scenario
 from quadmpc.vehicle import ExternalLoads, dynamics, hover_trim
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -45,7 +45,7 @@ def _fly(config: Config, prepare: bool, measure=lambda x, k: x, steps: int = 120
         t_us = k * TS_US
         y = measure(x, k)
         reference = scenario.reference(t_us * 1e-6)
-        answer = None if law is None else law.command_for(t_us, y, reference.as_vector())
+        answer = None if law is None else law.command_for(t_us, y)
         step = controller.step(t_us * 1e-6, y, reference)
         if answer is not None:
             pairs.append((answer, step.rotor_command))
@@ -97,16 +97,15 @@ def test_the_law_refuses_what_it_cannot_answer_exactly():
     controller.step(0.0, x, reference)
     law = controller.prepare_feedback(TS_US, scenario.reference(TS_US * 1e-6))
     assert law is not None
-    here, ref = law.state.copy(), law.reference
-    assert law.command_for(TS_US, here, ref) is not None
-    assert law.command_for(TS_US + 1, here, ref) is None  # another instant
-    assert law.command_for(TS_US, here, ref + np.array([0.0, 0.0, 0.1, 0.0])) is None  # another reference
+    here = law.state.copy()
+    assert law.command_for(TS_US, here) is not None
+    assert law.command_for(TS_US + 1, here) is None  # another instant
     far = here.copy()
     far[9] += 0.06  # 6 cm: beyond the radius
-    assert law.command_for(TS_US, far, ref) is None
+    assert law.command_for(TS_US, far) is None
     nan = here.copy()
     nan[0] = math.nan
-    assert law.command_for(TS_US, nan, ref) is None
+    assert law.command_for(TS_US, nan) is None
     # Samples between steps (measurement noise on) change the estimate before the step: no law.
     noisy = config_from_dict({"noise": {"position_m": 0.02}})
     filtered = make_offset_free(noisy)
@@ -128,7 +127,7 @@ def test_lmpc_without_the_bias_model_answers_far_from_its_prediction_with_the_st
     for k in range(20):
         t_us = k * TS_US
         reference = scenario.reference(t_us * 1e-6)
-        if law is not None and law.command_for(t_us, x, reference.as_vector()) is not None:
+        if law is not None and law.command_for(t_us, x) is not None:
             answered += 1
         step = controller.step(t_us * 1e-6, x, reference)
         law = controller.prepare_feedback(t_us + TS_US, scenario.reference((t_us + TS_US) * 1e-6))
@@ -156,10 +155,24 @@ def test_the_core_flies_the_law_and_checks_it_against_the_step():
     assert decision.step is not None and np.array_equal(decision.rotor_command, command)
     assert decision.feedback_error < 1e-9
     assert np.max(np.abs(decision.step.rotor_command - command)) == pytest.approx(decision.feedback_error)
+    # Another reference source (as a ground station's Hold installs one) with the same reference
+    # at that instant keeps the law; with another reference it does not.
+    following = np.asarray(decision.step.predicted_states)[1]
+    core.prepare_next()
+    same = scenario.reference(2 * TS_US * 1e-6)
+    core.reference_source = lambda _t_s: same
+    assert core.answer_from_law(2 * TS_US, following) is not None
+    core.on_state(2 * TS_US, following)
+    core.prepare_next()
+    elsewhere = Reference(np.array([0.0, 0.0, 1.0]), 0.0)
+    core.reference_source = lambda _t_s: elsewhere
+    assert core.answer_from_law(3 * TS_US, following) is None
     # A new reference (a mode change) drops the law prepared for the old one.
+    core.fly_reference(scenario.reference)
+    core.on_state(3 * TS_US, following)
     core.prepare_next()
     core.fly_reference(make_scenario("hover", config).reference)
-    assert core.answer_from_law(2 * TS_US, predicted) is None
+    assert core.answer_from_law(4 * TS_US, following) is None
 
 
 @pytest.mark.slow

@@ -49,6 +49,8 @@ from scipy.linalg import lapack
 from quadmpc.vehicle import FloatArray
 
 IntArray = NDArray[np.intp]
+SenseFlags = NDArray[np.int32]
+"""DAQP's per-row working-set flags."""
 """Row indices (numpy's default integer)."""
 ActiveSetStatus = Literal["solved", "infeasible", "max_iter", "inaccurate"]
 
@@ -394,6 +396,25 @@ class DaqpLeastNormQp:
             return np.zeros(self.n), int(flag), np.zeros(self.m), 0
         x, _, exitflag, info = self._model.solve()
         return x, int(exitflag), info["lam"], int(info["iterations"])
+
+    def sense_flags(self, rows: IntArray, signs: FloatArray) -> SenseFlags:
+        """A working set (rows, +1 at the lower bound, -1 at the upper) as DAQP's sense flags."""
+        sense = np.zeros(self.m, dtype=np.int32)
+        if len(rows) and 0 <= rows.min() and rows.max() < self.m:
+            sense[rows] = np.sign(signs) + _DAQP_LOWER
+        return sense
+
+    def solve_from(self, lower: FloatArray, upper: FloatArray, sense: SenseFlags) -> tuple[FloatArray, str]:
+        """The lean solve of a feedback law's instant: from `sense` (`sense_flags`; DAQP writes
+        its final working set into it), DAQP's own exit flag as the only check (the full step
+        that follows the answer checks it again). (c, "solved" | "infeasible" | "failed")."""
+        flag = self._model.update(bupper=upper, blower=lower, sense=sense)
+        if flag < 0:
+            return np.zeros(self.n), "infeasible" if flag == -1 else "failed"
+        x, _, exitflag, _ = self._model.solve()
+        if exitflag == 1:
+            return x, "solved"
+        return x, "infeasible" if exitflag == -1 else "failed"
 
     def solve(
         self,

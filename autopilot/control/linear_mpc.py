@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from autopilot.control.dual_active_set import SenseFlags
 from autopilot.control.estimator import (
     LinearStateFilter,
     PendingSamples,
@@ -68,17 +69,17 @@ is exact up to rounding: 1e-16 / 1e-5 relative, answers equal to the step's to 1
 
 @dataclass(frozen=True)
 class QuickSubsystem:
-    """One subsystem's QP at the coming control instant, prepared: its bounds and the input's
-    part without c as affine functions of the state (value at the predicted state, gain)."""
+    """One subsystem's QP at the coming control instant, prepared: where its lower bounds, upper
+    bounds and the input's part without c sit in the law's stacked affine values, and the
+    solver's warm start (the active set at the prediction)."""
 
     mpc: SubsystemMpc
-    lower: FloatArray
-    lower_gain: FloatArray
-    upper: FloatArray
-    upper_gain: FloatArray
-    free: float
-    free_gain: FloatArray
+    lower: slice
+    upper: slice
+    free: int
     warm: WorkingSet
+    sense: SenseFlags
+    """`warm` as DAQP's sense flags, set up once."""
 
 
 @dataclass(frozen=True)
@@ -88,14 +89,18 @@ class LinearFeedbackLaw(FeedbackLaw):
     one active-set solve per subsystem from the active set at the prediction."""
 
     quick: tuple[QuickSubsystem, ...] = ()
+    qp_rows: FloatArray = field(default_factory=lambda: np.zeros((0, N_STATES)))
+    """Every subsystem's QP bounds and free input part, stacked: value(x) = qp_rows x + qp_offsets."""
+    qp_offsets: FloatArray = field(default_factory=lambda: np.zeros(0))
     trim: FloatArray = field(default_factory=lambda: np.zeros(0))
     rotor_map: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
 
-    def solved_command(self, dx: FloatArray) -> FloatArray | None:
-        inputs = np.zeros(len(self.quick))
+    def solved_command(self, measured_state: FloatArray) -> FloatArray | None:
+        values = self.qp_rows @ measured_state
+        values += self.qp_offsets
+        inputs = [0.0] * len(self.quick)
         for k, q in enumerate(self.quick):
-            free = q.free + float(q.free_gain @ dx)
-            v = q.mpc.quick_input(q.lower + q.lower_gain @ dx, q.upper + q.upper_gain @ dx, free, q.warm)
+            v = q.mpc.quick_input(values[q.lower], values[q.upper], float(values[q.free]), q.warm, q.sense)
             if v is None:
                 return None
             inputs[k] = v
@@ -410,20 +415,34 @@ class LinearMpcController:
             gain[~np.isfinite(gain)] = 0.0  # a never-met margin (-inf) stays never met
             unbounded = margin > _NO_BOUND  # a side without a bound (inf, the QPs' 1e30): always met
             margin[unbounded], gain[unbounded] = np.inf, 0.0
-        quick = []
+        quick, rows, values, start = [], [], [], 0
         for name in SUBSYSTEMS:
             there, (lower_gain, upper_gain, free_gain) = affine[name], affine_gain[name]
             warm = at_base[name]
             assert there is not None and warm is not None  # checked above
-            lower, upper = there[0].copy(), there[1].copy()
-            for bound, bound_gain in ((lower, lower_gain), (upper, upper_gain)):
-                bound_gain[~(np.abs(bound) < _NO_BOUND)] = 0.0
+            mpc = self.mpcs[name]
+            m = len(there[0])
+            for bound, bound_gain in ((there[0], lower_gain), (there[1], upper_gain)):
+                bound_gain[~(np.abs(bound) < _NO_BOUND)] = 0.0  # no bound: none at any state
+                rows.append(bound_gain)
+                values.append(bound)
+            rows.append(free_gain[None, :])
+            values.append(np.array([there[2]]))
+            sense = mpc.warm_sense(warm[0])
             quick.append(
-                QuickSubsystem(self.mpcs[name], lower, lower_gain, upper, upper_gain, there[2], free_gain, warm[0])
+                QuickSubsystem(
+                    mpc, slice(start, start + m), slice(start + m, start + 2 * m), start + 2 * m, warm[0], sense
+                )
             )
+            start += 2 * m + 1
+        qp_rows = np.vstack(rows)
+        with np.errstate(invalid="ignore"):  # a side without a bound stays one
+            qp_offsets = np.concatenate(values) - qp_rows @ x0
         vehicle = self.config.vehicle
         return LinearFeedbackLaw(
             quick=tuple(quick),
+            qp_rows=qp_rows,
+            qp_offsets=qp_offsets,
             trim=self.u_s.copy(),
             rotor_map=self._rotor_map,
             time_usec=time_usec,

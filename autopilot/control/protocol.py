@@ -122,41 +122,48 @@ class FeedbackLaw:
     margin_gain: FloatArray
     """(k, 12) their gain."""
     _rows: FloatArray = field(init=False, repr=False)
-    _values: FloatArray = field(init=False, repr=False)
+    _offsets: FloatArray = field(init=False, repr=False)
     _box: tuple[int, int, int] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        # Every condition as one affine row set, so that answering is one product and one min:
-        # the margins, the radius on both sides (r -/+ dx >= 0) and the rotor bounds (the
-        # command strictly inside: the clip is not affine).
+        # Every condition as one affine row set of the measured state itself, so that answering
+        # is one product, one sum and one min (at a control instant each numpy call costs tens of
+        # microseconds on a cold CPU): the command, the margins, the radius on both sides
+        # (r -/+ (x - state) >= 0) and the rotor bounds (the command strictly inside: the clip is
+        # not affine). Offsets are the values at x = 0: value(x) = rows x + offsets.
         n = len(self.state)
         lo, hi = self.rotor_bounds
         eye = np.eye(n)
-        rows = [self.gain, self.margin_gain, -eye, eye, self.gain, -self.gain]
-        values = [self.command, self.margin, self.radius, self.radius, self.command - lo, hi - self.command]
-        object.__setattr__(self, "_rows", np.vstack(rows))
-        object.__setattr__(self, "_values", np.concatenate(values))
+        rows = np.vstack([self.gain, self.margin_gain, -eye, eye, self.gain, -self.gain])
+        at_state = np.concatenate(
+            [self.command, self.margin, self.radius, self.radius, self.command - lo, hi - self.command]
+        )
+        with np.errstate(invalid="ignore"):  # inf margins (always met) stay inf
+            offsets = at_state - rows @ self.state
+        object.__setattr__(self, "_rows", rows)
+        object.__setattr__(self, "_offsets", offsets)
         margins = len(self.command) + len(self.margin)
         object.__setattr__(self, "_box", (len(self.command), margins, margins + 2 * n))
 
-    def command_for(self, time_usec: int, measured_state: FloatArray, reference: FloatArray) -> FloatArray | None:
-        """The law's command for this state, or None when it does not apply here."""
-        if time_usec != self.time_usec or not np.array_equal(reference, self.reference):
+    def command_for(self, time_usec: int, measured_state: FloatArray) -> FloatArray | None:
+        """The law's command for this state (a float array of 12) at this instant, or None when it
+        does not apply here. The reference is the caller's to check (`reference`)."""
+        if time_usec != self.time_usec:
             return None
-        dx = np.asarray(measured_state, dtype=float) - self.state
-        values = self._values + self._rows @ dx
+        values = self._rows @ measured_state
+        values += self._offsets
         n_command, n_margin, n_radius = self._box
         if values[n_command:].min() >= -MARGIN_TOLERANCE:  # NaN: False
             return values[:n_command]
         if not values[n_margin:n_radius].min() >= 0.0:
             return None  # beyond the radius (or NaN)
-        command = self.solved_command(dx)  # another active set there: another affine law
+        command = self.solved_command(measured_state)  # another active set there: another affine law
         lo, hi = self.rotor_bounds
         if command is None or not (command.min() > lo and command.max() < hi):
             return None
         return command
 
-    def solved_command(self, dx: FloatArray) -> FloatArray | None:
+    def solved_command(self, measured_state: FloatArray) -> FloatArray | None:
         """Where the margins do not hold: a controller's quicker exact answer, if it has one (the
         linear MPC re-solves its QPs with the rest of the step prepared); here none."""
         return None

@@ -57,7 +57,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from autopilot.control.dual_active_set import DaqpLeastNormQp, IntArray, LeastNormPolytopeQp
+from autopilot.control.dual_active_set import DaqpLeastNormQp, IntArray, LeastNormPolytopeQp, SenseFlags
 from autopilot.control.steady_state_target import SteadyStateTarget, Target
 from autopilot.control.terminal_set import Polytope, lqr_gain, lqr_terminal_set
 from quadmpc.linearisation import DiscreteSubsystem
@@ -468,22 +468,39 @@ class SubsystemMpc:
         lower <= qp_rows c <= upper, for building another solver on the same QPs (the benchmark)."""
         return self._A_nom
 
-    def quick_input(self, lower: FloatArray, upper: FloatArray, free: float, warm: WorkingSet) -> float | None:
+    def warm_sense(self, warm: WorkingSet) -> SenseFlags:
+        """A working set as DAQP's sense flags (for `quick_input`; empty for the hand-written method)."""
+        if not isinstance(self._active_set, DaqpLeastNormQp):
+            return np.zeros(0, dtype=np.int32)
+        return self._active_set.sense_flags(np.asarray(warm[0], dtype=np.intp), np.asarray(warm[1], dtype=float))
+
+    def quick_input(
+        self, lower: FloatArray, upper: FloatArray, free: float, warm: WorkingSet, sense: SenseFlags
+    ) -> float | None:
         """The input for these QP bounds and the input's part without c (`last_affine`): one solve
-        of the active-set solver from `warm`, no target, plan or bookkeeping (the feedback law's
-        exact path when its active sets changed). None unless solved; pure but for the solver's
-        workspace, which every solve rewrites."""
-        rows, signs = np.asarray(warm[0], dtype=np.intp), np.asarray(warm[1], dtype=float)
-        res = self._active_set.solve(lower, upper, rows, signs)
+        of the active-set solver from `warm` (DAQP: from its `sense` flags, as `warm_sense` made
+        them), no target, plan or bookkeeping: the feedback law's exact path where its active sets
+        changed. None unless solved; pure but for the solver's workspace, which every solve
+        rewrites."""
+        qp = self._active_set
         tolerance = self.solver.active_set_feasibility_tol
-        if res.status == "infeasible" and tolerance > 0.0:
-            # As the step: infeasible by a rounding quantum, widened by as little as that.
-            widen = self._widening * tolerance
-            res = self._active_set.solve(lower - widen, upper + widen, rows, signs)
-        if res.status != "solved":
+        if isinstance(qp, DaqpLeastNormQp):
+            c, status = qp.solve_from(lower, upper, sense)
+            if status == "infeasible" and tolerance > 0.0:
+                # As the step: infeasible by a rounding quantum, widened by as little as that.
+                widen = self._widening * tolerance
+                c, status = qp.solve_from(lower - widen, upper + widen, np.zeros_like(sense))
+        else:
+            rows, signs = np.asarray(warm[0], dtype=np.intp), np.asarray(warm[1], dtype=float)
+            res = qp.solve(lower, upper, rows, signs)
+            if res.status == "infeasible" and tolerance > 0.0:
+                widen = self._widening * tolerance
+                res = qp.solve(lower - widen, upper + widen, rows, signs)
+            c, status = res.x, res.status
+        if status != "solved":
             return None
         d = self.design
-        return min(max(free + float(self._input_row_c @ res.x), d.input_min), d.input_max)
+        return min(max(free + float(self._input_row_c @ c), d.input_min), d.input_max)
 
     def _optimality_margins(
         self,

@@ -53,8 +53,9 @@ class Autopilot:
         self.command = np.zeros(N_ROTORS)
         self.next_control_us: int | None = None
         self.resets = 0
-        self._law: tuple[Controller, FeedbackLaw] | None = None
-        """The feedback law prepared for the next control instant, and the controller it is of."""
+        self._law: tuple[Controller, ReferenceSource, Reference, FeedbackLaw] | None = None
+        """The feedback law prepared for the next control instant, the controller it is of, and
+        the reference source and reference it was prepared with."""
         self._answered: tuple[int, FloatArray, Reference] | None = None
         """The control instant the law answered (time, command, reference): its step is still to run."""
 
@@ -115,12 +116,14 @@ class Autopilot:
         if prepare is None or not self.armed or self.reference_source is None or self.next_control_us is None:
             return
         t_us = self.next_control_us
+        source = self.reference_source
         try:
-            law = prepare(t_us, self.reference_source(t_us * 1e-6))
+            reference = source(t_us * 1e-6)
+            law = prepare(t_us, reference)
         except Exception:  # noqa: BLE001 - a plug-in's failing preparation costs its law, not the flight
             return
         if isinstance(law, FeedbackLaw):
-            self._law = (self.controller, law)
+            self._law = (self.controller, source, reference, law)
 
     def answer_from_law(self, time_usec: int, measured_state: FloatArray) -> FloatArray | None:
         """At a control instant: the prepared law's command for this state, when it applies
@@ -129,9 +132,15 @@ class Autopilot:
         prepared, self._law = self._law, None
         if prepared is None or prepared[0] is not self.controller or not self.control_due(time_usec):
             return None
-        assert self.reference_source is not None  # control_due
-        reference = self.reference_source(time_usec * 1e-6)
-        command = prepared[1].command_for(time_usec, measured_state, reference.as_vector())
+        controller, source, reference, law = prepared
+        if source is not self.reference_source:
+            # A reference source is a function of time: the same one gives the same reference
+            # at the same instant (no need to compute it again), another may not.
+            assert self.reference_source is not None  # control_due
+            reference = self.reference_source(time_usec * 1e-6)
+            if not np.array_equal(reference.as_vector(), law.reference):
+                return None
+        command = law.command_for(time_usec, measured_state)
         if command is None:
             return None
         self.command = command

@@ -121,13 +121,24 @@ def _raw(link: UdpMavlinkEndpoint) -> Iterator[Address]:
 
 REALTIME_PRIORITY = 10
 """The SCHED_FIFO priority of the last real-time flight (the configuration's default is off)."""
-REALTIME_FLIGHTS = (("", 0, True), ("_no_feedback_law", 0, False), ("_sched_fifo", REALTIME_PRIORITY, True))
-"""The real-time flights, each with its result keys' suffix: the defaults; the step answering
-every control instant itself (the peer of the feedback law, in the same run); SCHED_FIFO."""
+REALTIME_FLIGHTS = (
+    ("", 0, True, 0.001),
+    ("_no_feedback_law", 0, False, 0.001),
+    ("_no_grace", 0, True, 0.0),
+    ("_sched_fifo", REALTIME_PRIORITY, True, 0.001),
+)
+"""The real-time flights (result keys' suffix, SCHED_FIFO priority, feedback law, answer grace):
+the defaults; the step answering every control instant itself (the feedback law's peer, in the
+same run); no grace after the answer (its peer); SCHED_FIFO."""
 
 
 def fly_parts(
-    duration_s: float, clock: str, speed: float = 1.0, realtime_priority: int = 0, feedback_law: bool = True
+    duration_s: float,
+    clock: str,
+    speed: float = 1.0,
+    realtime_priority: int = 0,
+    feedback_law: bool = True,
+    answer_grace_s: float = 0.001,
 ) -> tuple[dict[str, NDArray[Any]], dict[str, NDArray[Any]]]:
     """sitl + autopilot (offset-free, MPC path) as processes, both loops at `realtime_priority`
     (SCHED_FIFO where the OS allows it; 0: ordinary time sharing), the autopilot answering from its
@@ -136,6 +147,7 @@ def fly_parts(
     config = work / "priority.toml"
     config.write_text(
         f"[autopilot]\nrealtime_priority = {realtime_priority}\nfeedback_law = {str(feedback_law).lower()}\n"
+        f"answer_grace_s = {answer_grace_s}\n"
         f"[sitl]\nrealtime_priority = {realtime_priority}\n"
     )
     common = [
@@ -271,8 +283,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         "unaccounted_s": loop_wall - sum(accounted.values()),
     }
     rt_duration = 5.0 if quick else 20.0
-    for suffix, priority, law in REALTIME_FLIGHTS:
-        s_rt, a_rt = fly_parts(rt_duration, "realtime", 1.0, priority, law)
+    for suffix, priority, law, grace in REALTIME_FLIGHTS:
+        s_rt, a_rt = fly_parts(rt_duration, "realtime", 1.0, priority, law, grace)
         result.update({f"{k}{suffix}": v for k, v in realtime_latency(s_rt, a_rt).items()})
 
     print(
@@ -301,9 +313,11 @@ def run(quick: bool = False) -> dict[str, Any]:
         + ", ".join(f"{k} {v:.2f}" for k, v in accounted.items())
         + f", rest {result['unaccounted_s']:.2f}"
     )
-    for suffix, priority, law in REALTIME_FLIGHTS:
-        how = (f"SCHED_FIFO {priority}" if priority else "time sharing") + (
-            ", feedback law (the default)" if law else ", the step answering (no feedback law)"
+    for suffix, priority, law, grace in REALTIME_FLIGHTS:
+        how = (
+            (f"SCHED_FIFO {priority}" if priority else "time sharing")
+            + (", feedback law" if law else ", the step answering (no feedback law)")
+            + (f", {grace * 1e3:g} ms grace" if grace else ", no grace after the answer")
         )
         lat = result[f"realtime_latency_ms{suffix}"]
         answers = result[f"feedback_law{suffix}"]

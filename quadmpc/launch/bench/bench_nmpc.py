@@ -224,7 +224,7 @@ def run(quick: bool = False) -> dict[str, Any]:
                     f"error ratio nmpc/peer {r['nmpc_error_ratio']:.3f}"
                 )
             print(
-                f"{name:22s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
+                f"{name:22s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.2f} ms  "
                 f"rms error {r['rms_position_error_m']:.4f} m  max tilt {r['max_tilt_deg']:.1f} deg  "
                 f"final |roll| {r['final_abs_roll_deg']:.1f} deg  "
                 f"fallbacks {r['fallbacks']}{extra}"
