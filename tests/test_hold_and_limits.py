@@ -30,9 +30,14 @@ if TYPE_CHECKING:
 pytestmark = pytest.mark.slow
 
 AUTO_LOITER = (4 << 16) | (3 << 24)
+SPEED = 2.0
+"""The simulator runs at twice real time; the streams are paced by the wall clock, so the test
+asks for them twice as often as their defaults and sees them at their default simulated rates."""
 TELEMETRY_PERIOD_S = 0.2
-"""LOCAL_POSITION_NED's default period (5 Hz): the age of the position the test saw at Hold."""
-CLOCK_PERIOD_US = 200_000
+"""LOCAL_POSITION_NED's period in simulated time (its default 5 Hz, asked for at 10 Hz at twice
+real time): the age of the position the test saw at Hold."""
+POSITION_PERIOD_US = int(TELEMETRY_PERIOD_S / SPEED * 1e6)
+CLOCK_PERIOD_US = POSITION_PERIOD_US
 """GPS_RAW_INT's period as the test asks for it (default 1 Hz): its time_usec is the simulated
 time of the state the streams carry, the test's clock, read as often as the positions."""
 WALL_PER_SIM_S = 10.0
@@ -108,12 +113,12 @@ class Session:
         *_, (_, p, v) = self.states_for(sim_s)
         return p, v
 
-    def watch_hold(self, position: np.ndarray, velocity: np.ndarray, watch_s: float = 13.0) -> float:
+    def watch_hold(self, position: np.ndarray, velocity: np.ndarray, watch_s: float = 16.0) -> float:
         """After a Hold commanded at `position` (read just before, with `velocity`): the vehicle
         goes no farther past it than the braking bound, and ends stopped there (within one
         telemetry period at that speed plus 0.1 m of settling) over the last 3 of `watch_s`
-        simulated seconds. How far past it went. (From 1 m/s it has settled by 8.3-8.8 s, measured:
-        13 s leaves the last 3 s of the watch at least 1 s after it.)"""
+        simulated seconds. How far past it went. (From 1 m/s it has settled by 8.4-9.7 s in five
+        runs, once past 10 s: 16 s leaves the last 3 s of the watch 3 s after the latest seen.)"""
         speed = float(np.linalg.norm(velocity[:2]))
         direction = velocity[:2] / speed if speed > 0.05 else np.zeros(2)
         bound = braking_bound_m(speed)
@@ -177,13 +182,14 @@ def test_finding_2_repeated_hold_stops_a_goto_and_targets_beyond_the_limits_are_
     from gcs_harness import GcsClient, ProcessVehicle
 
     port = free_udp_port()
-    vehicle = ProcessVehicle(tmp_path, gcs_port=port)
+    vehicle = ProcessVehicle(tmp_path, gcs_port=port, speed=SPEED)
     client = GcsClient(port)
     s = Session(vehicle, client)
     try:
         assert client.wait("HEARTBEAT", 20.0) is not None, vehicle.logs()
         # The telemetry clock (GPS_RAW_INT) as often as the positions it dates.
         assert client.command(511, 24, CLOCK_PERIOD_US).result == m.MAV_RESULT_ACCEPTED
+        assert client.command(511, 32, POSITION_PERIOD_US).result == m.MAV_RESULT_ACCEPTED
         deadline = time.monotonic() + 20.0
         while client.command(400, 1).result != m.MAV_RESULT_ACCEPTED:
             assert time.monotonic() < deadline, vehicle.logs()

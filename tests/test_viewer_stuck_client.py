@@ -1,9 +1,10 @@
-"""A viewer that subscribes to everything and never reads slows nothing: two real-time flights of
-the same scenario, one without the live view and one with `--foxglove` and such a client (a raw
-socket with a 4 KiB receive buffer, `ground_station.viewer_probe --no-read`). In both the flight log
-is complete (every state and control step the parts counted, no gap, nothing lost) and the
-autopilot met every control deadline (no deadline miss, no budget overrun). Afterwards the client
-reads what reached it: less than the flight, so the server did hold back and drop for it."""
+"""A viewer that subscribes to everything and never reads slows nothing: a real-time flight with
+`--foxglove` and such a client (a raw socket with a 4 KiB receive buffer, `ground_station.
+viewer_probe --no-read`). The flight log is complete (every state and control step the parts
+counted, no gap, nothing lost) and the autopilot met every control deadline (no deadline miss, no
+budget overrun), as every flight without a viewer does (tests/test_ground_station.py and
+tests/test_sitl_autopilot.py check those). Afterwards the client reads what reached it: less
+than the flight, so the server did hold back and drop for it."""
 
 from __future__ import annotations
 
@@ -70,9 +71,6 @@ def check_complete_and_on_time(summary: dict[str, Any]) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_a_viewer_that_never_reads_slows_neither_the_log_nor_the_autopilot(tmp_path: Path) -> None:
-    without = fly(tmp_path / "without")
-    check_complete_and_on_time(without)
-
     port = free_tcp_port()
     out = tmp_path / "stuck.jsonl"
     client = subprocess.Popen(
@@ -109,10 +107,9 @@ def test_a_viewer_that_never_reads_slows_neither_the_log_nor_the_autopilot(tmp_p
     assert all(e["event"] != "message" for e in events[: kinds.index("resumed")])
     got = events[-1]["messages"]
     print(f"stuck client: received after the flight {got}; log rows {rows}")
-    for name, summary in (("without", without), ("with", with_viewer)):
-        link = summary["link"]
-        print(f"{name} viewer: sitl { ({k: v for k, v in link.items() if 'deadline' in k or 'overrun' in k}) }")
-    # the simulator's view of the controller's deadline: the same as without the viewer (the flight's
-    # last step may go unanswered when the flight ends, in either)
+    link = with_viewer["link"]
+    print(f"with the viewer: sitl { ({k: v for k, v in link.items() if 'deadline' in k or 'overrun' in k}) }")
+    # the simulator's view of the controller's deadline: as without a viewer (the flight's last step
+    # may go unanswered when the flight ends)
     assert with_viewer["link"].get("sitl_control_deadline_misses", 0) <= 1
     assert got.get("/vehicle1/sitl/truth", 0) < rows["sitl_truth"], "the client was not held back"

@@ -405,9 +405,10 @@ class DaqpLeastNormQp:
         return sense
 
     def solve_from(self, lower: FloatArray, upper: FloatArray, sense: SenseFlags) -> tuple[FloatArray, str]:
-        """The lean solve of a feedback law's instant: from `sense` (`sense_flags`; DAQP writes
-        its final working set into it), DAQP's own exit flag as the only check (the full step
-        that follows the answer checks it again). (c, "solved" | "infeasible" | "failed")."""
+        """The lean solve of a feedback law's instant: from `sense` (`sense_flags`; DAQP may
+        write its final working set into it, so it serves one solve), DAQP's own exit flag as
+        the only check (the full step that follows the answer checks the answer again).
+        (c, "solved" | "infeasible" | "failed")."""
         flag = self._model.update(bupper=upper, blower=lower, sense=sense)
         if flag < 0:
             return np.zeros(self.n), "infeasible" if flag == -1 else "failed"

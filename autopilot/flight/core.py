@@ -132,7 +132,7 @@ class Autopilot:
         prepared, self._law = self._law, None
         if prepared is None or prepared[0] is not self.controller or not self.control_due(time_usec):
             return None
-        controller, source, reference, law = prepared
+        _, source, reference, law = prepared
         if source is not self.reference_source:
             # A reference source is a function of time: the same one gives the same reference
             # at the same instant (no need to compute it again), another may not.
