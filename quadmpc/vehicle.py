@@ -27,7 +27,6 @@ from functools import lru_cache
 from typing import Any, Final, overload
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -399,6 +398,8 @@ def hover_trim(params: VehicleParams) -> FloatArray:
         thrust, mx, my, mz = (params.mixing @ u).tolist()
         d = rate_and_velocity_derivatives(body, (thrust, mx, my, mz), 0.0, 0.0, 0.0, 0.0, 0.0)
         return np.array([d[0], d[1], d[2], d[5]])
+
+    import scipy.optimize  # here: 0.8 s of import that the processes not linearising (sitl, ground station) skip
 
     solution = scipy.optimize.root(residual, guess, tol=1e-14)
     if not solution.success:
