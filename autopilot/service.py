@@ -215,8 +215,9 @@ class AutopilotService:
         self._answered_early: tuple[int, Address, FloatArray, float] | None = None
         """The control instant the feedback law has answered, while its step runs."""
         self._feedback = not options.lockstep and config.autopilot.feedback_law
-        self._grace_s = 0.0 if options.lockstep else config.autopilot.answer_grace_s
         """Real time: answer control instants from the controller's prepared feedback law."""
+        self._grace_s = 0.0 if options.lockstep else config.autopilot.answer_grace_s
+        """Real time: how long a control answer's receiver gets before the work after it."""
         self._held_message: tuple[FloatArray, bool, Any] | None = None
         """The held command's answer message, and the command array and armed state it was built for."""
         if not options.lockstep:
@@ -301,9 +302,7 @@ class AutopilotService:
         answered_wall: float | None = None
         if early is not None:
             # The prepared law's command leaves now; the step follows, off the answer's path.
-            frame = self.link.pack(actuator_controls_message(t_us, early, True, self.options.lockstep))
-            self.last_answer = frame
-            self.link.send_frame(frame, sender)
+            self._send_control(t_us, early, True, sender)
             answered_wall = time.perf_counter() - tic
             self._give_way()
         stepping = (t_us, sender, state, tic)
@@ -353,11 +352,7 @@ class AutopilotService:
         """Send the answer of a control instant (unless `sent`: the feedback law's went first);
         then (never before) count, log, record and publish it. `wall`: state in -> answer out."""
         if not sent:
-            frame = self.link.pack(
-                actuator_controls_message(t_us, decision.rotor_command, decision.armed, self.options.lockstep)
-            )
-            self.last_answer = frame
-            self.link.send_frame(frame, sender)
+            self._send_control(t_us, decision.rotor_command, decision.armed, sender)
             self._give_way()
         if decision.step is not None:
             self.counters.control_steps += 1
@@ -384,6 +379,12 @@ class AutopilotService:
             self.record.add(t_us, state, decision, wall)
             self._publish(t_us, state, decision, wall)
         self._after_answer()
+
+    def _send_control(self, t_us: int, command: FloatArray, armed: bool, sender: Address) -> None:
+        """A control instant's HIL_ACTUATOR_CONTROLS, kept as the answer to a re-sent state."""
+        frame = self.link.pack(actuator_controls_message(t_us, command, armed, self.options.lockstep))
+        self.last_answer = frame
+        self.link.send_frame(frame, sender)
 
     def _give_way(self) -> None:
         """Real time: a control instant's answer has left; its receiver reads it before the

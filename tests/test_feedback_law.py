@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.control.linear_mpc import make_lmpc, make_offset_free
-from autopilot.control.protocol import FeedbackLaw
+from autopilot.control.linear_mpc import LinearFeedbackLaw, make_lmpc, make_offset_free
+from autopilot.control.protocol import ControlStep, FeedbackLaw
 from autopilot.flight.core import Autopilot
 from quadmpc.config import Config, config_from_dict
 from quadmpc.integration import rk4_steps
@@ -67,14 +67,19 @@ def test_preparing_laws_leaves_the_flight_unchanged_to_the_bit():
     assert np.array_equal(plain, with_laws)
 
 
-def test_the_law_is_the_step_where_it_answers():
+@pytest.mark.parametrize("solver", ["daqp", "active-set"])
+def test_the_law_is_the_step_where_it_answers(solver, monkeypatch):
     """On the path with states quantised as HIL_STATE carries them (float32) and a measurement
     error of 3 mm / 3 mm/s, so that active sets do change between prediction and measurement:
     wherever the law answers (by its margins, or by its prepared QPs) it is the step's command:
     to rounding by its margins, to the solver's tolerance where a QP had to be widened by its
-    feasibility tolerance (the autopilot counts more than 1e-6 as a mismatch)."""
-    config = Config()
+    feasibility tolerance (the autopilot counts more than 1e-6 as a mismatch). Both ways are
+    taken, with DAQP and with the hand-written active-set method."""
+    config = config_from_dict({"mpc": {"qp_solver": solver}})
     rng = np.random.default_rng(7)
+    resolved = []
+    solve = LinearFeedbackLaw.solved_command
+    monkeypatch.setattr(LinearFeedbackLaw, "solved_command", lambda law, x: resolved.append(1) or solve(law, x))
 
     def measured(x, k):
         y = x.astype(np.float32).astype(float)
@@ -86,6 +91,7 @@ def test_the_law_is_the_step_where_it_answers():
     errors = np.array([float(np.max(np.abs(a - b))) for a, b in pairs])
     assert errors.max() < 1e-7
     assert np.median(errors) < 1e-12
+    assert 10 <= len(resolved) <= len(pairs) - 10, (len(resolved), len(pairs))  # both ways taken
 
 
 def test_the_law_refuses_what_it_cannot_answer_exactly():
@@ -173,6 +179,59 @@ def test_the_core_flies_the_law_and_checks_it_against_the_step():
     core.prepare_next()
     core.fly_reference(make_scenario("hover", config).reference)
     assert core.answer_from_law(4 * TS_US, following) is None
+
+
+class _Preparing:
+    """A controller whose feedback law is wrong by a known amount, or whose preparation raises."""
+
+    name = "preparing"
+
+    def __init__(self, offset: float, fails: bool = False) -> None:
+        self.offset, self.fails = offset, fails
+
+    def step(self, t_s, measured_state, reference):
+        return ControlStep(rotor_command=np.full(4, 0.7), status="optimal", iterations=0, solve_time_s=0.0)
+
+    def reset(self) -> None:
+        pass
+
+    def prepare_feedback(self, time_usec, reference):
+        if self.fails:
+            raise RuntimeError("no law today")
+        return FeedbackLaw(
+            time_usec=time_usec,
+            reference=reference.as_vector(),
+            state=np.zeros(12),
+            command=np.full(4, 0.7 + self.offset),
+            gain=np.zeros((4, 12)),
+            radius=np.ones(12),
+            rotor_bounds=(0.0, 1.5),
+            margin=np.zeros(0),
+            margin_gain=np.zeros((0, 12)),
+        )
+
+
+def test_the_core_reports_how_far_a_law_was_from_its_step_and_survives_a_failing_one():
+    """A plug-in's law 0.05 off its own step: flown (it is the answer), and the decision says
+    0.05; a preparation that raises leaves no law, and the step answers."""
+    hover = np.full(4, 0.7)
+    core = Autopilot(_Preparing(0.05), 0.2, hover)
+    core.arm()
+    core.fly_reference(make_scenario("hover", Config()).reference)
+    core.on_state(0, np.zeros(12))
+    core.prepare_next()
+    command = core.answer_from_law(TS_US, np.zeros(12))
+    assert command is not None and np.allclose(command, 0.75)
+    decision = core.on_state(TS_US, np.zeros(12))
+    assert np.allclose(decision.rotor_command, 0.75) and decision.feedback_error == pytest.approx(0.05)
+    failing = Autopilot(_Preparing(0.0, fails=True), 0.2, hover)
+    failing.arm()
+    failing.fly_reference(make_scenario("hover", Config()).reference)
+    failing.on_state(0, np.zeros(12))
+    failing.prepare_next()
+    assert failing.answer_from_law(TS_US, np.zeros(12)) is None
+    decision = failing.on_state(TS_US, np.zeros(12))
+    assert decision.step is not None and math.isnan(decision.feedback_error)
 
 
 @pytest.mark.slow

@@ -49,9 +49,9 @@ from scipy.linalg import lapack
 from quadmpc.vehicle import FloatArray
 
 IntArray = NDArray[np.intp]
+"""Row indices (numpy's default integer)."""
 SenseFlags = NDArray[np.int32]
 """DAQP's per-row working-set flags."""
-"""Row indices (numpy's default integer)."""
 ActiveSetStatus = Literal["solved", "infeasible", "max_iter", "inaccurate"]
 
 

@@ -60,8 +60,6 @@ the predicted one for the prepared feedback law to answer. Inside it the law's o
 (exact: the QPs' optimality conditions); the radius keeps the law away from what they leave out
 (the terminal scale lambda and the yaw's unwrapping are not affine). It is wider than what the
 link itself quantises (HIL_STATE's positions to 1e-7 deg, about 1 cm; velocities to 1 cm/s)."""
-_NO_BOUND = 1e20
-"""A margin this large is a QP row side without a bound."""
 FEEDBACK_PROBE = 1e-5
 """The finite difference of the law's gain (state units). Inside an affine region a difference
 is exact up to rounding: 1e-16 / 1e-5 relative, answers equal to the step's to 1e-12 measured."""
@@ -105,6 +103,14 @@ class LinearFeedbackLaw(FeedbackLaw):
                 return None
             inputs[k] = v
         return self.trim + self.rotor_map @ inputs
+
+
+def _slope(probed: Any, there: Any) -> Any:
+    """(probed - there) / FEEDBACK_PROBE, and 0 where either is infinite: a side without a bound
+    (or a never-met margin, -inf) is that at every state."""
+    now, then = np.asarray(probed, dtype=float), np.asarray(there, dtype=float)
+    finite = np.isfinite(now) & np.isfinite(then)
+    return np.subtract(now, then, out=np.zeros(now.shape), where=finite) / FEEDBACK_PROBE
 
 
 def _copied(value: Any) -> Any:
@@ -394,14 +400,13 @@ class LinearMpcController:
                     # The QP's bounds and the input's free part are affine in the state whatever the
                     # active set; the law's gain and margins only inside one affine region.
                     for j in range(3):
-                        affine_gain[name][j][..., i] = (probed[j] - there[j]) / FEEDBACK_PROBE
+                        affine_gain[name][j][..., i] = _slope(probed[j], there[j])
                     if now[0] != then[0] or now[1].shape != then[1].shape:
                         on_border = True  # a probe left the region: the prediction is on its border
                         continue
                     row = SUBSYSTEMS.index(name)
-                    gain_v[row, i] = (probe.subsystem_inputs[name] - base.subsystem_inputs[name]) / FEEDBACK_PROBE
-                    with np.errstate(invalid="ignore"):  # inf - inf: a side without a bound, set below
-                        margin_gain[name][:, i] = (now[1] - then[1]) / FEEDBACK_PROBE
+                    gain_v[row, i] = _slope(probe.subsystem_inputs[name], base.subsystem_inputs[name])
+                    margin_gain[name][:, i] = _slope(now[1], then[1])
         finally:
             for mpc in self.mpcs.values():
                 mpc.margins_wanted = False
@@ -412,9 +417,6 @@ class LinearMpcController:
         else:
             margin = np.concatenate([m[1] for m in at_base.values() if m is not None])
             gain = np.vstack(list(margin_gain.values()))
-            gain[~np.isfinite(gain)] = 0.0  # a never-met margin (-inf) stays never met
-            unbounded = margin > _NO_BOUND  # a side without a bound (inf, the QPs' 1e30): always met
-            margin[unbounded], gain[unbounded] = np.inf, 0.0
         quick, rows, values, start = [], [], [], 0
         for name in SUBSYSTEMS:
             there, (lower_gain, upper_gain, free_gain) = affine[name], affine_gain[name]
@@ -422,10 +424,8 @@ class LinearMpcController:
             assert there is not None and warm is not None  # checked above
             mpc = self.mpcs[name]
             m = len(there[0])
-            for bound, bound_gain in ((there[0], lower_gain), (there[1], upper_gain)):
-                bound_gain[~(np.abs(bound) < _NO_BOUND)] = 0.0  # no bound: none at any state
-                rows.append(bound_gain)
-                values.append(bound)
+            rows += [lower_gain, upper_gain]
+            values += [there[0], there[1]]
             rows.append(free_gain[None, :])
             values.append(np.array([there[2]]))
             sense = mpc.warm_sense(warm[0])
@@ -436,8 +436,7 @@ class LinearMpcController:
             )
             start += 2 * m + 1
         qp_rows = np.vstack(rows)
-        with np.errstate(invalid="ignore"):  # a side without a bound stays one
-            qp_offsets = np.concatenate(values) - qp_rows @ x0
+        qp_offsets = np.concatenate(values) - qp_rows @ x0
         vehicle = self.config.vehicle
         return LinearFeedbackLaw(
             quick=tuple(quick),

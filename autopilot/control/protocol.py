@@ -14,11 +14,12 @@ state-feedback law (no solver; pure, since it may run while a step is solving) t
 flies in real time when a step runs past its budget and there is no plan left to shift. Without
 it the fallback is hover thrust.
 
-Optionally, `prepare_feedback(t_s, reference) -> FeedbackLaw | None`: the feedback phase of the
-real-time iteration scheme. Right after a step (off the answer's path) the controller prepares the
-next control instant's command as an affine law of the state it will measure then; when that state
-arrives the autopilot answers with the law at once (a 4 x 12 product) and runs the full step after
-the answer has left. Real time only, and only when the controller offers it (the linear MPCs do).
+Optionally, `prepare_feedback(time_usec, reference) -> FeedbackLaw | None` (`PreparesFeedback`):
+the feedback phase of the real-time iteration scheme. Right after a step (off the answer's path)
+the controller prepares the next control instant's command as an affine law of the state it will
+measure then; when that state arrives the autopilot answers with the law at once (a 4 x 12 product)
+and runs the full step after the answer has left. Real time only, and only when the controller
+offers it (the linear MPCs do).
 
 A step may report, besides the command: which law it used (`status`), solver iterations and time,
 the state it acted on (`state_estimate`, with its standard deviations `estimate_std` and the
@@ -138,10 +139,8 @@ class FeedbackLaw:
         at_state = np.concatenate(
             [self.command, self.margin, self.radius, self.radius, self.command - lo, hi - self.command]
         )
-        with np.errstate(invalid="ignore"):  # inf margins (always met) stay inf
-            offsets = at_state - rows @ self.state
         object.__setattr__(self, "_rows", rows)
-        object.__setattr__(self, "_offsets", offsets)
+        object.__setattr__(self, "_offsets", at_state - rows @ self.state)
         margins = len(self.command) + len(self.margin)
         object.__setattr__(self, "_box", (len(self.command), margins, margins + 2 * n))
 
@@ -199,6 +198,17 @@ class SampleObserver(Protocol):
         """A state measured at t_s between control instants (the command of the last step held).
         It must only be kept for the next `step` (never fail, never block): in real time the
         step may still be solving in another thread."""
+        ...
+
+
+class PreparesFeedback(Protocol):
+    """What a controller may add to `Controller` so that a control instant is answered before its
+    step (real time; see `FeedbackLaw`). Optional: the autopilot core looks for it with getattr."""
+
+    def prepare_feedback(self, time_usec: int, reference: Reference) -> FeedbackLaw | None:
+        """Right after a step: the law for the next control instant at time_usec (simulated us),
+        whose reference will be `reference`; None when there is none to give. It may run trial
+        steps, but must leave the controller's next step as if it had not been called."""
         ...
 
 

@@ -512,10 +512,10 @@ class SubsystemMpc:
         lam: FloatArray,
         adjusted: bool,
     ) -> tuple[WorkingSet, FloatArray]:
-        """The working set, and how far this QP's answer is from changing its active set, as 2m numbers that are all
-        >= 0 exactly when (c, the working set) satisfy the KKT conditions: each row's slack to its
-        lower and to its upper bound, with the multiplier in place of the slack of a bound it is
-        held at. Inside an affine region of the MPC they are affine in the state, so a feedback law
+        """The working set, and how far this QP's answer is from changing its active set: 2m numbers
+        that are all >= 0 exactly when (c, the working set) satisfy the KKT conditions, each row's
+        slack to its lower and to its upper bound, with the multiplier in place of the slack of a
+        bound it is held at. Inside an affine region of the MPC they are affine in the state, so a feedback law
         can carry them (`prepare_feedback`). A margin of -inf where the law would not be exact: a
         terminal row held while lambda < 1 (lambda is a minimum of the target's margins, not
         affine in it), and where the step `adjusted` its bounds (a step-1 bound out of reach, a
