@@ -10,10 +10,13 @@ the bit, and it must refuse states it cannot answer exactly. Over the real proce
 from __future__ import annotations
 
 import math
+import os
 import re
 import signal
 import subprocess
 import sys
+import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +27,10 @@ from autopilot.control.protocol import ControlStep, FeedbackLaw
 from autopilot.flight.core import Autopilot
 from quadmpc.config import Config, config_from_dict
 from quadmpc.integration import rk4_steps
+from quadmpc.mavlink_transport import SITL_COMPONENT_ID, UdpMavlinkEndpoint
 from quadmpc.scenarios import Reference, make_scenario
 from quadmpc.vehicle import ExternalLoads, dynamics, hover_trim
+from sitl.service import Simulator
 
 ROOT = Path(__file__).resolve().parent.parent
 TS_US = 200_000
@@ -269,3 +274,115 @@ def test_realtime_flight_with_the_law_off_answers_every_instant_with_the_step(tm
         error = np.asarray(record["feedback_error"], dtype=float)
         steps = len(record["time_usec"])
     assert steps >= 18 and not np.isfinite(error).any()
+
+
+SLOW_STEP_WITH_A_LAW = textwrap.dedent(
+    '''
+    """Hover thrust with a feedback law 0.01 above it; the step at 1.0 s takes 0.3 s."""
+    import time
+
+    import numpy as np
+
+    from autopilot.control.protocol import ControlStep, FeedbackLaw
+    from quadmpc.vehicle import hover_trim
+
+
+    class SlowBehindItsLaw:
+        name = "slow-law"
+
+        def __init__(self, config):
+            self.hover = np.full(4, hover_trim(config.vehicle))
+
+        def step(self, t_s, measured_state, reference):
+            if abs(t_s - 1.0) < 1e-6:
+                time.sleep(0.3)
+            return ControlStep(rotor_command=self.hover, status="optimal", iterations=0, solve_time_s=0.0)
+
+        def reset(self):
+            pass
+
+        def prepare_feedback(self, time_usec, reference):
+            return FeedbackLaw(
+                time_usec=time_usec,
+                reference=reference.as_vector(),
+                state=np.zeros(12),
+                command=self.hover + 0.01,
+                gain=np.zeros((4, 12)),
+                radius=np.full(12, 100.0),
+                rotor_bounds=(0.0, 1.5),
+                margin=np.zeros(0),
+                margin_gain=np.zeros((0, 12)),
+            )
+
+
+    def make(config):
+        return SlowBehindItsLaw(config)
+    '''
+)
+
+
+@pytest.mark.slow
+def test_a_step_running_late_behind_its_laws_answer_is_not_answered_again(tmp_path: Path) -> None:
+    """Real time over UDP (the test is the simulator, 50 Hz): the law answers the instant at 1.0 s
+    and its step then sleeps 0.3 s, past the 50 ms budget. That instant gets one answer, the law's;
+    the states arriving during the sleep are answered by the alarm's stand-in with the law's
+    command held (not hover, not a fallback); no budget overrun or deadline miss is counted (the
+    answer was on time), and the record shows the law's answers 0.01 off their steps."""
+    (tmp_path / "slow_law.py").write_text(SLOW_STEP_WITH_A_LAW)
+    sim_link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, SITL_COMPONENT_ID)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path)])}
+    autopilot = subprocess.Popen(
+        [sys.executable, "-m", "autopilot", "--controller", "slow_law:make", "--scenario", "hover"]
+        + ["--clock", "realtime", "--sim-port", str(sim_link.address[1]), "--no-gcs", "--no-telemetry"]
+        + ["--record", str(tmp_path / "a.npz")],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    answers: dict[int, list[np.ndarray]] = {}
+    try:
+        config = Config()
+        hover = hover_trim(config.vehicle)
+        sim = Simulator(config, np.r_[np.zeros(11), 1.0])
+        address = None
+        deadline = time.monotonic() + 30
+        while address is None:  # its heartbeat says where it is
+            assert time.monotonic() < deadline and autopilot.poll() is None, "the autopilot did not start"
+            sim_link.wait_readable(0.5)
+            for message, sender in sim_link.receive():
+                if message.get_type() == "HEARTBEAT":
+                    address = sender
+        start = time.monotonic()
+        for _ in range(100):  # 2 s of states
+            sim_link.send_to(sim.state_message(), address)
+            sim.advance()
+            while True:
+                for message, _sender in sim_link.receive():
+                    if message.get_type() == "HIL_ACTUATOR_CONTROLS":
+                        answers.setdefault(message.time_usec, []).append(np.array(message.controls[:4]) * 1.5)
+                pause = start + sim.time_usec * 1e-6 - time.monotonic()
+                if pause <= 0:
+                    break
+                sim_link.wait_readable(pause)
+    finally:
+        autopilot.terminate()
+        _, err = autopilot.communicate(timeout=30)
+        sim_link.close()
+    assert autopilot.returncode == 0, err[-2000:]
+    law = hover + 0.01
+    late = 1_000_000
+    assert len(answers[late]) == 1 and np.allclose(answers[late][0], law, atol=1e-6), answers[late]
+    # Until the next control instant (1.2 s, which finds the step still solving: a fallback, as
+    # without a law) the stand-in answered the states that came during the sleep, with the law's.
+    during = [t for t in answers if late < t < late + 200_000]
+    assert len(during) >= 5, sorted(answers)
+    assert all(np.allclose(a, law, atol=1e-6) for t in during for a in answers[t]), {t: answers[t] for t in during}
+    with np.load(tmp_path / "a.npz") as record:
+        counters = {k.removeprefix("counter_"): int(record[k]) for k in record.files if k.startswith("counter_")}
+        error = np.asarray(record["feedback_error"], dtype=float)
+    assert counters["budget_overruns"] == 0 and counters["deadline_misses"] == 0, counters
+    assert counters["feedback_answers"] >= 8 and counters["feedback_mismatches"] == counters["feedback_answers"]
+    assert np.allclose(error[np.isfinite(error)], 0.01)
+    assert "feedback law's answer was 0.01 off" in err
