@@ -457,6 +457,13 @@ class NmpcSettings:
     cold_start_iterations: int = bounded(30, 1, 500)
     """Iterations allowed on the first step (no previous solution to shift). [1, 500]: the first
     step's time (500 iterations at N = 40: seconds)."""
+    cold_start_step_iterations: int = bounded(3, 1, 500)
+    """Of those, at most this many in one control step: a cold start that has not converged by
+    then flies its iterate (as every real-time iteration does) and goes on in the next steps
+    from it, shifted, with the exact Hessian. Bounds a step's time: the recovery from upside down
+    takes 10-15 iterations of 5-10 ms; spread 3 a step, it falls and settles as when converged in
+    its first step (112.7 m against 112.7 m, at the origin from 22.8 s against 23.0 s). [1, 500];
+    cold_start_iterations (or more) converges within the first step."""
     cold_start_turn_s: float = bounded(4.0, 0.0, 600.0, lo_open=True)
     """The cold-start guess turns roll and pitch to upright (nearest 2 pi multiple) over this time.
     (0, 600] s."""
@@ -502,6 +509,11 @@ class NmpcSettings:
     """OSQP iteration cap per QP. [1, 1e5]: it bounds the time of a QP that does not converge."""
     check_termination: int = bounded(10, 0, 10_000)
     """OSQP checks convergence every this many iterations (0: only at max_iter). [0, 1e4]."""
+    qp_solver: Literal["daqp", "osqp"] = "daqp"
+    """daqp: each SQP iteration's QP condensed onto the input steps (160 variables at N = 40) and
+    solved exactly by DAQP's dual active-set method, warm-started from the shifted working set,
+    with OSQP on the sparse QP as the fallback when DAQP fails; osqp: the sparse multiple-shooting
+    QP on OSQP alone (eps_abs, eps_rel, max_iter, check_termination apply to it)."""
     max_inexact_primal_residual: float = bounded(1e-2, 0.0, 1e3)
     """A QP stopped at max_iter is still used as an SQP step when its primal residual is below this.
     [0, 1e3]."""
@@ -528,6 +540,7 @@ class NmpcSettings:
         )
         _require(0 < self.max_bias < 1.5, "max_bias", "must be in (0, 1.5)", self.max_bias)
         _require(self.yaw_wrap in ("nearest", "none"), "yaw_wrap", "must be nearest or none", self.yaw_wrap)
+        _require(self.qp_solver in ("daqp", "osqp"), "qp_solver", "must be daqp or osqp", self.qp_solver)
         _require(
             self.horizon * self.rk4_substeps <= MAX_NMPC_RK4_STAGES,
             "rk4_substeps",

@@ -3,7 +3,8 @@
 tests/data/metrics_before_layers.json holds the summaries of every built-in controller on every
 scenario, flown in lockstep through the three processes before the restructuring; lockstep is
 deterministic, so the same flight must give the same numbers to 1e-9 (the NMPC's inverted
-recovery amplifies rounding to parts in a thousand, and is held as test_metrics_unchanged says).
+recovery amplifies rounding to parts in a thousand, and is held as test_metrics_unchanged says;
+the NMPC flies the settings it was recorded with, RECORDED_NMPC).
 CI flies a representative set (each controller on the "MPC" path, and the flights that stress
 the fallbacks); `QUADMPC_ALL_FLIGHTS=1` flies the whole table.
 """
@@ -17,7 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_metrics_unchanged import CHAOTIC, COUNTS, flatten
+from test_metrics_unchanged import CHAOTIC, COUNTS, RECORDED_NMPC, flatten
 
 ROOT = Path(__file__).resolve().parent.parent
 BEFORE = json.loads((ROOT / "tests" / "data" / "metrics_before_layers.json").read_text())
@@ -36,9 +37,11 @@ if os.environ.get("QUADMPC_ALL_FLIGHTS"):
 @pytest.mark.slow
 @pytest.mark.parametrize(("controller", "scenario"), FLIGHTS)
 def test_fly_metrics_equal_the_recorded_ones(controller: str, scenario: str, tmp_path: Path) -> None:
+    recorded = tmp_path / "recorded.toml"
+    recorded.write_text("[nmpc]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in RECORDED_NMPC.items()))
     done = subprocess.run(
         [sys.executable, "-m", "quadmpc", "fly", "--controller", controller, "--scenario", scenario, "--json"]
-        + ["--quiet", "--no-gcs", "--work-dir", str(tmp_path)],
+        + ["--quiet", "--no-gcs", "--work-dir", str(tmp_path), "--config", str(recorded)],
         cwd=ROOT,
         capture_output=True,
         text=True,

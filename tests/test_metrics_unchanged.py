@@ -9,6 +9,11 @@ code itself, moving the initial roll pi by one ulp moves rms_error_m.x by 5.1e-3
 the linear MPC's 4.9 km fall turns DAQP's 6.7e-16 difference from the hand-written solver in the
 first z answer into 8e-7 (one ulp of the initial roll moves the same metrics by 1.6e-7 to 9e-7).
 Those two are held to their CHAOTIC tolerance, their step and fallback counts exactly.
+
+The NMPC was recorded on the sparse QP with OSQP and its cold start in one step; it now condenses
+its QP for DAQP and spreads a long cold start over steps by default (a different solver, not a
+refactoring: the DAQP flights are held to the OSQP ones in tests/test_condensed_qp.py), so its
+recorded flights are flown with RECORDED_NMPC, the settings that reproduce the recorded method.
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ TOLERANCE = 1e-9
 CHAOTIC: dict[tuple[str, str], float] = {("nmpc", "recover-inverted"): 2e-2, ("lmpc", "recover-inverted"): 1e-5}
 """Flights in which floating-point noise grows, and their tolerance (see the module docstring)."""
 COUNTS = frozenset({"steps", "fallbacks", "duration_s"})
+RECORDED_NMPC: dict[str, Any] = {"qp_solver": "osqp", "cold_start_step_iterations": 30}
+"""The NMPC settings the recording was made with (today's defaults are DAQP and 3)."""
 
 
 def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -61,7 +68,7 @@ def test_every_controller_and_scenario_is_recorded() -> None:
 
 @pytest.mark.parametrize(("controller", "scenario"), cases())
 def test_metrics_equal_the_recording(controller: str, scenario: str) -> None:
-    config = config_from_dict({"disturbance": {"rotor_bias": -0.1}})
+    config = config_from_dict({"disturbance": {"rotor_bias": -0.1}, "nmpc": RECORDED_NMPC})
     record = run_closed_loop(config, scenario, controller)
     measured = flatten(summary(record, config.mpc.tilt_max_rad))
     expected = RECORDED[controller][scenario]

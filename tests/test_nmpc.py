@@ -207,14 +207,16 @@ def test_exact_hessian_blocks_are_convex_and_act_only_on_curved_variables() -> N
 # ---------------------------------------------------------------- robustness
 
 
-def test_failed_qp_falls_back_to_shifted_plan_then_hover() -> None:
-    controller = NonlinearMpc(PARAMS, NmpcSettings(max_shifted_steps=2))
+@pytest.mark.parametrize("qp_solver", ["daqp", "osqp"])
+def test_failed_qp_falls_back_to_shifted_plan_then_hover(qp_solver: str) -> None:
+    controller = NonlinearMpc(PARAMS, NmpcSettings(max_shifted_steps=2, qp_solver=qp_solver))
     scenario = make_scenario("step")
     x = scenario.initial_state
     first = controller.step(0.0, x, scenario.reference(0.0))
     assert first.status == "optimal"
     planned_inputs = controller._plan.u.copy()
-    # An OSQP that can never finish: every later QP fails.
+    # A DAQP and an OSQP that can never finish (DAQP's failure goes to OSQP): every later QP fails.
+    controller._condensed.max_iter = 0
     controller._osqp.update_settings(max_iter=1)
     controller.settings = dataclasses.replace(controller.settings, max_inexact_primal_residual=0.0)
     statuses, commands = [], []
@@ -342,9 +344,10 @@ def test_recovers_from_upside_down() -> None:
     assert all(s == "optimal" for s in record.status), set(record.status)
     assert np.all(np.isfinite(record.state))
     # The README: "falls 113 m, upright and hovering at the origin from 23 s". Measured with
-    # `quadmpc simulate --controller nmpc --scenario recover-inverted --bias 0 --json` and its record:
-    # lowest z -112.80 m; from 23 s on within 6.4 cm of the origin, tilt under 1.1 degrees, speed
-    # under 0.17 m/s; at 22 s still 21 cm away and at 22.8 s still moving at 0.2 m/s.
+    # `quadmpc simulate --controller nmpc --scenario recover-inverted --bias 0 --json` and its record
+    # (DAQP, the cold start spread over 4 steps): lowest z -112.70 m; hovering by the test's
+    # measure from 22.8 s on; from 25 s within 1.8 cm, tilt under 0.31 degrees. On OSQP with the
+    # cold start in one step (the method before): -112.80 m, from 23 s.
     assert -np.min(record.state[:, I_Z]) == pytest.approx(113.0, abs=0.5)
     roll = np.abs(wrap_angle(record.state[:, I_ALPHA]))
     pitch = np.abs(wrap_angle(record.state[:, I_BETA]))

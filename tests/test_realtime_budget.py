@@ -1,11 +1,13 @@
 """Real time that holds: the NMPC's recovery from upside down, flown in real time through the
-three processes, answers every control step within its deadline, the slow cold start included.
+three processes, answers every control step within its deadline, the cold start included.
 
-The cold start (a righting guess and up to 30 SQP iterations with the dynamics' curvature) takes
-0.3-0.8 s on this kind of machine; the autopilot does not wait for it: the vehicle flies the
-righting law the cold start is seeded with, then the plan shifted, until the solver catches up.
-Timing is not asserted (that is the benchmark's job); the behaviour is: no answer later than Ts,
-the budget's fallbacks counted, and the vehicle upright at the origin by 30 s.
+The cold start (a righting guess and 10-15 SQP iterations with the dynamics' curvature) runs at
+most [nmpc] cold_start_step_iterations (3) iterations a step, so on this kind of machine it fits
+the 50 ms budget; should a step still run past it (a loaded machine), the autopilot does not wait:
+the vehicle flies the righting law the cold start is seeded with, or the plan shifted, until the
+solver catches up. Timing is not asserted (that is the benchmark's job); the behaviour is: no
+answer later than Ts, every overrun answered by a fallback, and the vehicle upright at the origin
+by 30 s.
 """
 
 from __future__ import annotations
@@ -35,19 +37,17 @@ def test_realtime_inverted_recovery_answers_every_step_in_time(tmp_path: Path) -
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     link = summary["link"]
-    # The cold start ran past its budget: the first answer was the righting law, on time.
-    assert link.get("autopilot_budget_overruns", 0) >= 1 and link.get("autopilot_budget_law", 0) >= 1
-    assert (
-        "t = 0.000 s: nmpc: step over its budget of 50 ms; flying its quick fallback law"
-        in (tmp_path / "autopilot.log").read_text()
-    )
     assert link.get("autopilot_deadline_misses", 0) == 0
+    # Every step past its budget (none on a quiet machine) was answered by a fallback on time.
+    overruns = link.get("autopilot_budget_overruns", 0)
+    answered = sum(link.get(f"autopilot_budget_{kind}", 0) for kind in ("shifted", "law", "hover"))
+    assert answered >= overruns
     with sqlite3.connect(summary["log"]) as db:
         late = db.execute("SELECT COUNT(*) FROM autopilot_control WHERE deadline_missed").fetchone()[0]
         steps = db.execute("SELECT COUNT(*) FROM autopilot_control").fetchone()[0]
         worst = db.execute("SELECT MAX(step_time_s) FROM autopilot_control").fetchone()[0]
     assert steps == 150 and late == 0
-    print(f"worst controller step {worst * 1e3:.1f} ms (budget 50 ms)")
+    print(f"worst controller step {worst * 1e3:.1f} ms (budget 50 ms), {overruns} over it")
     # Upright and at the origin by 30 s.
     assert max(abs(v) for v in summary["final_error_m"].values()) < 0.05
     assert abs(summary["final_yaw_error_rad"]) < 0.05

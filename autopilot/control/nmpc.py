@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from typing import Final
 
@@ -55,6 +56,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from autopilot.control.condensed_qp import CondensedQp, StageCosts
 from autopilot.control.estimator import (
     FilterNoise,
     NonlinearStateFilter,
@@ -206,15 +208,39 @@ class MultipleShootingQp:
     def _hessian(self) -> sp.csc_matrix:
         n, s = self.horizon, self.settings
         reg = s.regularisation
-        diag_x = (2.0 * self.node_weight[:, None] * self.q_state[None, :] + reg).ravel()
+        self.state_weight = 2.0 * self.node_weight[:, None] * self.q_state[None, :] + reg
+        """(N+1, 12): the diagonal of each node's state Hessian."""
+        diag_x = self.state_weight.ravel().copy()
         diag_x[:NX] += 1.0  # dx_0 is fixed by its constraint
-        blocks = [sp.diags(diag_x)]
         if s.input_penalty == "deviation":
-            blocks.append(sp.diags(np.full(NU * n, 2.0 * s.r + reg)))
+            self.input_weight = (2.0 * s.r + reg) * np.eye(NU)
         else:
-            stage = 2.0 * s.r * np.ones((NU, NU)) + reg * np.eye(NU)
-            blocks.append(sp.block_diag([sp.csc_matrix(np.triu(stage))] * n))
+            self.input_weight = 2.0 * s.r * np.ones((NU, NU)) + reg * np.eye(NU)
+        blocks = [sp.diags(diag_x), sp.block_diag([sp.csc_matrix(np.triu(self.input_weight))] * n)]
         return sp.csc_matrix(sp.triu(sp.block_diag(blocks), format="csc"))
+
+    def stage_costs(self, q: FloatArray, curvature: FloatArray | None) -> StageCosts:
+        """This QP's cost stage by stage (for the condensed QP): the diagonal state weights, the
+        input weight and q, plus the curvature blocks (N, 9, 9) over (CURVED_STATES of x_k, u_k)."""
+        n = self.horizon
+        state_hessian = np.zeros((n + 1, NX, NX))
+        idx = np.arange(NX)
+        state_hessian[:, idx, idx] = self.state_weight
+        cross = np.zeros((n, NU, NX))
+        input_hessian = np.repeat(self.input_weight[None], n, axis=0)
+        if curvature is not None:
+            curved = np.asarray(CURVED_STATES)
+            n_c = curved.size
+            state_hessian[np.ix_(np.arange(n), curved, curved)] += curvature[:, :n_c, :n_c]
+            cross[:, :, curved] = curvature[:, n_c:, :n_c]
+            input_hessian = input_hessian + curvature[:, n_c:, n_c:]
+        return StageCosts(
+            state_hessian=state_hessian,
+            cross=cross,
+            input_hessian=input_hessian,
+            state_linear=q[: self.n_x].reshape(n + 1, NX),
+            input_linear=q[self.n_x :].reshape(n, NU),
+        )
 
     def _build_hessian_pattern(self, base: sp.csc_matrix) -> None:
         """P's pattern: the constant cost Hessian plus, per stage, a dense block over CURVED_VARIABLES.
@@ -358,6 +384,8 @@ class _Plan:
     x: FloatArray  # (N + 1, 12)
     u: FloatArray  # (N, 4)
     y: FloatArray | None
+    working_set: NDArray[np.int32] | None = None
+    """DAQP's working set on the condensed QP (qp_solver = "daqp"), a warm start once shifted."""
 
 
 class NonlinearMpc:
@@ -400,6 +428,11 @@ class NonlinearMpc:
             verbose=False,
         )
         self._p_is_base = True
+        self._condensed = CondensedQp(self.settings.horizon, NX, NU, (I_ALPHA, I_BETA))
+        self.qp_fallbacks = 0
+        self.last_qp_failure: str | None = None
+        self._last_working_set: NDArray[np.int32] | None = None
+        """SQP iterations whose condensed QP DAQP did not solve, solved by OSQP instead."""
         self._pending = PendingSamples()
         self._state_filter = self._make_state_filter(state_filter_noise, estimator_settings)
         self._bias_estimator = self._make_bias_estimator(estimator_settings) if self._state_filter is None else None
@@ -471,6 +504,9 @@ class NonlinearMpc:
         self._last_t: float | None = None
         self._far = False
         self._shifted_steps = 0
+        self._cold_iterations_left = 0
+        self.cold_start_steps = 0
+        """Steps the last cold start took to converge (its iterations spread over them)."""
         self._bias = 0.0
         self._bias_filter_running = False
         self._last_command: FloatArray | None = None
@@ -617,8 +653,9 @@ class NonlinearMpc:
         """The plan moved `steps` control periods on, its tail held at the last input."""
         n = self.settings.horizon
         steps = min(steps, n)
+        working = None if plan.working_set is None else self._condensed.shifted_working_set(plan.working_set, steps)
         if steps == 0:
-            return _Plan(plan.x.copy(), plan.u.copy(), None if plan.y is None else plan.y.copy())
+            return _Plan(plan.x.copy(), plan.u.copy(), None if plan.y is None else plan.y.copy(), working)
         u = np.concatenate([plan.u[steps:], np.repeat(plan.u[-1:], steps, axis=0)])
         x = np.empty_like(plan.x)
         x[: n + 1 - steps] = plan.x[steps:]
@@ -639,7 +676,7 @@ class NonlinearMpc:
             y_in = np.concatenate([y_in[steps:], np.repeat(y_in[-1:], steps, axis=0)])
             y_trust = np.concatenate([y_trust[steps:], np.zeros((steps, 2))])
             y = np.concatenate([y_init, y_dyn.ravel(), y_in.ravel(), y_trust.ravel()])
-        return _Plan(x=x, u=u, y=y)
+        return _Plan(x=x, u=u, y=y, working_set=working)
 
     @staticmethod
     def _align_angles(plan: _Plan, measured: FloatArray) -> None:
@@ -660,7 +697,7 @@ class NonlinearMpc:
     ) -> tuple[_Plan, float, int, float] | str:
         """One Gauss-Newton step from `plan`.
 
-        Returns (new plan, |du|_inf, OSQP iterations, solve s) or a failure text."""
+        Returns (new plan, |du|_inf, QP iterations, QP solve s) or a failure text."""
         s = self.settings
         bounds = self._applied_bounds()
         u_lin = np.clip(plan.u, *bounds)
@@ -669,14 +706,82 @@ class NonlinearMpc:
         )
         if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(a_step)) and np.all(np.isfinite(b_step))):
             return "non-finite linearisation"
-        plan_lin = _Plan(plan.x, u_lin, plan.y)
+        plan_lin = _Plan(plan.x, u_lin, plan.y, plan.working_set)
         q, lo, hi = self.qp.vectors(plan_lin.x, plan_lin.u, x_next, measured, target, bounds)
-        updates = {"q": q, "l": lo, "u": hi, "Ax": self.qp.constraint_values(a_step, b_step)}
+        curvature = None
         if exact_hessian and warm_y is not None:
             curvature = self._lagrangian_curvature(plan_lin.x, plan_lin.u, a_step, b_step, warm_y)
-            if curvature is not None:
-                updates["Px"] = self.qp.hessian_values(curvature)
-                self._p_is_base = False
+        solved: tuple[FloatArray, FloatArray, int, float] | str | None = None
+        if s.qp_solver == "daqp":
+            solved = self._condensed_step(plan_lin, x_next, a_step, b_step, measured, q, lo, hi, curvature)
+        if solved is None:
+            solved = self._sparse_step(plan_lin, a_step, b_step, q, lo, hi, curvature, warm_y)
+        if isinstance(solved, str):
+            return solved
+        dz, y, iterations, seconds = solved
+        if not np.all(np.isfinite(dz)):
+            return "non-finite QP solution"
+        dx = dz[: self.qp.n_x].reshape(s.horizon + 1, NX)
+        du = dz[self.qp.n_x :].reshape(s.horizon, NU)
+        new = _Plan(x=plan_lin.x + dx, u=np.clip(plan_lin.u + du, *bounds), y=y, working_set=self._last_working_set)
+        if np.max(np.abs(new.x)) > s.divergence_bound:
+            return "predicted states beyond divergence_bound"
+        return new, float(np.max(np.abs(du))), iterations, seconds
+
+    def _condensed_step(
+        self,
+        plan: _Plan,
+        x_next: FloatArray,
+        a_step: FloatArray,
+        b_step: FloatArray,
+        measured: FloatArray,
+        q: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        curvature: FloatArray | None,
+    ) -> tuple[FloatArray, FloatArray, int, float] | None:
+        """The QP condensed and solved by DAQP: (dz, y, iterations, s), or None if DAQP failed
+        (counted in qp_fallbacks; the sparse QP on OSQP then takes the iteration)."""
+        n, n_eq = self.settings.horizon, self.qp.n_x
+        tic = time.perf_counter()
+        solution = self._condensed.solve(
+            a_step,
+            b_step,
+            x_next - plan.x[1:],
+            measured - plan.x[0],
+            self.qp.stage_costs(q, curvature),
+            lo[n_eq : n_eq + NU * n].reshape(n, NU),
+            hi[n_eq : n_eq + NU * n].reshape(n, NU),
+            self.settings.trust_region_rad,
+            plan.working_set,
+        )
+        seconds = time.perf_counter() - tic
+        if solution.status != "solved":
+            self.qp_fallbacks += 1
+            self.last_qp_failure = solution.detail
+            self._last_working_set = None
+            return None
+        self._last_working_set = solution.working_set
+        return np.concatenate([solution.dx.ravel(), solution.du.ravel()]), solution.y, solution.iterations, seconds
+
+    def _sparse_step(
+        self,
+        plan: _Plan,
+        a_step: FloatArray,
+        b_step: FloatArray,
+        q: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        curvature: FloatArray | None,
+        warm_y: FloatArray | None,
+    ) -> tuple[FloatArray, FloatArray, int, float] | str:
+        """The sparse multiple-shooting QP on OSQP: (dz, y, iterations, s) or a failure text."""
+        s = self.settings
+        self._last_working_set = None
+        updates = {"q": q, "l": lo, "u": hi, "Ax": self.qp.constraint_values(a_step, b_step)}
+        if curvature is not None:
+            updates["Px"] = self.qp.hessian_values(curvature)
+            self._p_is_base = False
         elif not self._p_is_base:
             updates["Px"] = self.qp.hessian_values(None)
             self._p_is_base = True
@@ -692,15 +797,7 @@ class NonlinearMpc:
         )
         if info.status_val not in _ACCEPTED_STATUS and not inexact_ok:
             return f"QP status {info.status}"
-        dz = np.asarray(result.x, dtype=float)
-        if not np.all(np.isfinite(dz)):
-            return "non-finite QP solution"
-        dx = dz[: self.qp.n_x].reshape(s.horizon + 1, NX)
-        du = dz[self.qp.n_x :].reshape(s.horizon, NU)
-        new = _Plan(x=plan_lin.x + dx, u=np.clip(plan_lin.u + du, *bounds), y=np.array(result.y, dtype=float))
-        if np.max(np.abs(new.x)) > s.divergence_bound:
-            return "predicted states beyond divergence_bound"
-        return new, float(np.max(np.abs(du))), int(info.iter), seconds
+        return np.asarray(result.x, dtype=float), np.array(result.y, dtype=float), int(info.iter), seconds
 
     def _lagrangian_curvature(
         self, x_bar: FloatArray, u_bar: FloatArray, a_step: FloatArray, b_step: FloatArray, y: FloatArray
@@ -760,11 +857,16 @@ class NonlinearMpc:
         cold = self._plan is None or self._last_t is None or t_s < self._last_t
         if cold:
             plan = self._cold_guess(measured, target)
-            max_iterations = max(s.cold_start_iterations, s.sqp_iterations)
+            self._cold_iterations_left = max(s.cold_start_iterations, s.sqp_iterations)
         else:
             assert self._plan is not None and self._last_t is not None
             periods = int(round((t_s - self._last_t) / self.sample_time_s))
             plan = self._shifted(self._plan, max(periods, 0))
+        # A cold start goes on over as many steps as it needs, a few iterations a step.
+        starting = self._cold_iterations_left > 0
+        if starting:
+            max_iterations = min(self._cold_iterations_left, s.cold_start_step_iterations)
+        else:
             max_iterations = max(s.max_sqp_iterations, s.sqp_iterations)
         self._align_angles(plan, measured)
         self._last_t = t_s
@@ -774,10 +876,11 @@ class NonlinearMpc:
         previous_step = math.inf
         warm_y = plan.y
         failure: str | None = None
+        converged = False
         while done < max_iterations:
             # Gauss-Newton neglects the dynamics' curvature weighted by the multipliers; far from a
             # solution (large steps: a cold start, an inverted vehicle) that term decides convergence.
-            exact = s.hessian == "exact" or (s.hessian == "auto" and (cold or self._far))
+            exact = s.hessian == "exact" or (s.hessian == "auto" and (starting or self._far))
             outcome = self._sqp_iteration(accepted or plan, measured, target, warm_y, exact)
             if isinstance(outcome, str):
                 failure = outcome
@@ -792,13 +895,20 @@ class NonlinearMpc:
                 break
             accepted, warm_y, previous_step = new, new.y, step_size
             if done >= s.sqp_iterations and step_size <= s.sqp_step_tolerance:
+                converged = True
                 break
 
         if accepted is None:
+            self._cold_iterations_left = 0
             return self._fallback(failure or "no SQP iteration", measured, plan, total_iter, total_time)
         self._plan = accepted
         self._shifted_steps = 0
         self.last_failure = None
+        if starting:
+            # Not converged yet: the next steps go on from this iterate, flown meanwhile as every
+            # real-time iteration's is (measured: as good as converging within the first step).
+            self._cold_iterations_left = 0 if converged or failure is not None else self._cold_iterations_left - done
+            self.cold_start_steps += 1
         command = self._command(accepted.u[0])
         self._last_command = command
         return ControlStep(
@@ -839,6 +949,7 @@ class NonlinearMpc:
             assert shifted_plan is not None
             self._shifted_steps += 1
             shifted_plan.y = None  # the duals belonged to a failed QP
+            shifted_plan.working_set = None
             self._plan = shifted_plan
             status: StepStatus = "shifted"
             command = self._command(shifted_plan.u[0])
