@@ -457,20 +457,28 @@ class NmpcSettings:
     cold_start_iterations: int = bounded(30, 1, 500)
     """Iterations allowed on the first step (no previous solution to shift). [1, 500]: the first
     step's time (500 iterations at N = 40: seconds)."""
-    cold_start_step_iterations: int = bounded(3, 1, 500)
-    """Of those, at most this many in one control step: a cold start that has not converged by
-    then flies its iterate (as every real-time iteration does) and goes on in the next steps
-    from it, shifted, with the exact Hessian. Bounds a step's time: the recovery from upside down
-    takes 10-15 iterations of 5-10 ms; spread 3 a step, it falls and settles as when converged in
-    its first step (112.7 m against 112.7 m, at the origin from 22.8 s against 23.0 s). [1, 500];
+    cold_start_step_iterations: int = bounded(2, 1, 500)
+    """Of those, at most this many in one control step when the cold start runs on the exact
+    Hessian (see exact_hessian_tilt_rad): one that has not converged by then flies its iterate
+    (as every real-time iteration does) and goes on in the next steps from it, shifted. (A cold
+    start on Gauss-Newton, 2 ms an iteration, converges within its first step: flying its early
+    iterates overshoots a step with the authors' input penalty.) Bounds a step's time: the recovery from upside down
+    takes 10-15 iterations of 5-15 ms; spread 2 a step, it falls and settles as when converged in
+    its first step (112.8 m against 112.7 m, at the origin from 22.8 s against 23.0 s). [1, 500];
     cold_start_iterations (or more) converges within the first step."""
     cold_start_turn_s: float = bounded(4.0, 0.0, 600.0, lo_open=True)
     """The cold-start guess turns roll and pitch to upright (nearest 2 pi multiple) over this time.
     (0, 600] s."""
     hessian: Literal["auto", "gauss-newton", "exact"] = "auto"
     """gauss-newton: the cost Hessian (P constant); exact: plus the dynamics' curvature weighted by the
-    QP multipliers, convexified per stage (P updated; about 4 ms more per iteration); auto: exact on a
-    cold start and after an iteration whose input step exceeded exact_hessian_step, else Gauss-Newton."""
+    QP multipliers, convexified per stage (P updated; about 2-4 ms more per iteration); auto: exact on
+    a cold start from beyond exact_hessian_tilt_rad and after an iteration whose input step exceeded
+    exact_hessian_step, else Gauss-Newton."""
+    exact_hessian_tilt_rad: float = bounded(0.5, 0.0, math.pi)
+    """auto: a cold start from a roll or pitch beyond this (from upright, in radians) uses the
+    exact Hessian throughout; one from nearer upright uses Gauss-Newton, which converges there in
+    the same few iterations at a third of the cost (the curvature is a third of an exact one's
+    time). [0, pi]: 0 = every cold start exact."""
     exact_hessian_step: float = bounded(0.3, 0.0, 10.0)
     """auto: |du|_inf (rotor command units) above which the next iteration uses the exact Hessian.
     [0, 10]: the commands span 1.5."""

@@ -220,9 +220,26 @@ def test_a_cold_start_allowed_every_iteration_in_one_step_converges_there() -> N
     assert controller._cold_iterations_left == 0
 
 
-def test_a_hover_start_converges_within_its_first_step() -> None:
-    """From hover (the step scenario) the cold start needs only a few iterations: nothing changes."""
-    controller = NonlinearMpc(PARAMS, NmpcSettings())
-    scenario = make_scenario("step")
-    step = controller.step(0.0, scenario.initial_state, scenario.reference(0.0))
-    assert step.status == "optimal" and controller.cold_start_steps == 1 and controller._cold_iterations_left == 0
+def test_a_cold_start_from_near_upright_runs_gauss_newton() -> None:
+    """From hover (the step scenario) the curvature is left out of the cold start (it costs two
+    thirds of an exact iteration, and Gauss-Newton converges there as fast); from upside down it
+    is in from the first iteration with multipliers to weight it."""
+    for scenario_name, expected in (("step", False), ("recover-inverted", True)):
+        controller = NonlinearMpc(PARAMS, NmpcSettings())
+        exact: list[bool] = []
+        original = controller._sqp_iteration
+
+        def counted(plan, measured, target, warm_y, exact_hessian, original=original, exact=exact):
+            exact.append(exact_hessian)
+            return original(plan, measured, target, warm_y, exact_hessian)
+
+        controller._sqp_iteration = counted  # type: ignore[method-assign]
+        scenario = make_scenario(scenario_name)
+        step = controller.step(0.0, scenario.initial_state, scenario.reference(0.0))
+        # From upside down 2 exact iterations a step; from hover Gauss-Newton to convergence.
+        assert step.status == "optimal" and exact == [expected] * (2 if expected else len(exact)), scenario_name
+        assert controller.cold_start_steps == 1 and (controller._cold_iterations_left > 0) == expected
+    # The recorded method: every cold start exact.
+    controller = NonlinearMpc(PARAMS, NmpcSettings(exact_hessian_tilt_rad=0.0))
+    controller.step(0.0, make_scenario("step").initial_state, make_scenario("step").reference(0.0))
+    assert controller._cold_exact

@@ -11,7 +11,8 @@ first z answer into 8e-7 (one ulp of the initial roll moves the same metrics by 
 Those two are held to their CHAOTIC tolerance, their step and fallback counts exactly.
 
 The NMPC was recorded on the sparse QP with OSQP and its cold start in one step; it now condenses
-its QP for DAQP and spreads a long cold start over steps by default (a different solver, not a
+its QP for DAQP, spreads a long cold start over steps and starts from near upright on
+Gauss-Newton by default (a different method, not a
 refactoring: the DAQP flights are held to the OSQP ones in tests/test_condensed_qp.py), so its
 recorded flights are flown with RECORDED_NMPC, the settings that reproduce the recorded method.
 """
@@ -35,8 +36,9 @@ TOLERANCE = 1e-9
 CHAOTIC: dict[tuple[str, str], float] = {("nmpc", "recover-inverted"): 2e-2, ("lmpc", "recover-inverted"): 1e-5}
 """Flights in which floating-point noise grows, and their tolerance (see the module docstring)."""
 COUNTS = frozenset({"steps", "fallbacks", "duration_s"})
-RECORDED_NMPC: dict[str, Any] = {"qp_solver": "osqp", "cold_start_step_iterations": 30}
-"""The NMPC settings the recording was made with (today's defaults are DAQP and 3)."""
+RECORDED_NMPC: dict[str, Any] = {"qp_solver": "osqp", "cold_start_step_iterations": 30, "exact_hessian_tilt_rad": 0.0}
+"""The NMPC settings the recording was made with (today's defaults: DAQP, 3 iterations a step,
+Gauss-Newton for a cold start from near upright)."""
 
 
 def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:

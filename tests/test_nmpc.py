@@ -345,7 +345,7 @@ def test_recovers_from_upside_down() -> None:
     assert np.all(np.isfinite(record.state))
     # The README: "falls 113 m, upright and hovering at the origin from 23 s". Measured with
     # `quadmpc simulate --controller nmpc --scenario recover-inverted --bias 0 --json` and its record
-    # (DAQP, the cold start spread over 4 steps): lowest z -112.70 m; hovering by the test's
+    # (DAQP, the cold start spread over 6 steps): lowest z -112.82 m; hovering by the test's
     # measure from 22.8 s on; from 25 s within 1.8 cm, tilt under 0.31 degrees. On OSQP with the
     # cold start in one step (the method before): -112.80 m, from 23 s.
     assert -np.min(record.state[:, I_Z]) == pytest.approx(113.0, abs=0.5)

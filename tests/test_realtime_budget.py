@@ -2,7 +2,7 @@
 three processes, answers every control step within its deadline, the cold start included.
 
 The cold start (a righting guess and 10-15 SQP iterations with the dynamics' curvature) runs at
-most [nmpc] cold_start_step_iterations (3) iterations a step, so on this kind of machine it fits
+most [nmpc] cold_start_step_iterations (2) iterations a step, so on this kind of machine it fits
 the 50 ms budget; should a step still run past it (a loaded machine), the autopilot does not wait:
 the vehicle flies the righting law the cold start is seeded with, or the plan shifted, until the
 solver catches up. Timing is not asserted (that is the benchmark's job); the behaviour is: no

@@ -282,16 +282,17 @@ def alive(pid: int) -> bool:
 
 
 INTERRUPTED = """
-duration = 20.0
+duration = 10.0
 [base]
 scenario = "mpc-path"
 controller = "offset-free"
 [[axes]]
 field = "seed"
-linspace = [0, 23, 24]
+linspace = [0, 11, 12]
 [base.noise]
 position_m = 0.002
 """
+RUNS = 12
 
 
 @pytest.mark.slow
@@ -313,7 +314,7 @@ def test_killed_mid_sweep_keeps_what_finished_and_the_rerun_flies_the_rest(tmp_p
     process.send_signal(how)
     _, err = process.communicate(timeout=60)
     rows = journal_rows(out)
-    assert 3 <= len(rows) < 24
+    assert 3 <= len(rows) < RUNS
     assert all(r["ok"] for r in rows)
     if how == signal.SIGINT:
         assert process.returncode == 130, err.decode()
@@ -330,10 +331,10 @@ def test_killed_mid_sweep_keeps_what_finished_and_the_rerun_flies_the_rest(tmp_p
 
     again = sweep(tmp_path, "long.toml", "--out", str(out), "--workers", "2", "--no-figures")
     assert again["resumed"] == len(rows)
-    assert again["flown"] == 24 - len(rows)
-    assert again["done"] == 24 and again["failed"] == 0
+    assert again["flown"] == RUNS - len(rows)
+    assert again["done"] == RUNS and again["failed"] == 0
     final = table(out)
-    assert len(final) == 24 and len({r["run"] for r in final}) == 24
+    assert len(final) == RUNS and len({r["run"] for r in final}) == RUNS
     before = {r["run"]: r["rms_position_error_m"] for r in rows}
     assert all(before[r["run"]] == r["rms_position_error_m"] for r in final if r["run"] in before)
     # Once more: nothing left to fly.

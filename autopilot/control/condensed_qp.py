@@ -32,6 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final, Literal
 
+import daqp
 import numpy as np
 from numpy.typing import NDArray
 
@@ -230,8 +231,6 @@ class CondensedQp:
         Through DAQP's one-shot `solve`: the Hessian changes every iteration, and a workspace's
         `update` with a new H and A measured 20x slower here (6.7 ms against 0.33 ms at 160
         variables and 80 rows) than setting up afresh."""
-        import daqp
-
         x, _, exitflag, info = daqp.solve(
             hessian, f, rows, upper, lower, sense, primal_tol=self.primal_tolerance, iter_limit=self.max_iter
         )

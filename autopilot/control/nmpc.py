@@ -505,6 +505,7 @@ class NonlinearMpc:
         self._far = False
         self._shifted_steps = 0
         self._cold_iterations_left = 0
+        self._cold_exact = False
         self.cold_start_steps = 0
         """Steps the last cold start took to converge (its iterations spread over them)."""
         self._bias = 0.0
@@ -858,14 +859,19 @@ class NonlinearMpc:
         if cold:
             plan = self._cold_guess(measured, target)
             self._cold_iterations_left = max(s.cold_start_iterations, s.sqp_iterations)
+            tilt = math.acos(max(-1.0, min(1.0, math.cos(measured[I_ALPHA]) * math.cos(measured[I_BETA]))))
+            self._cold_exact = tilt >= s.exact_hessian_tilt_rad
         else:
             assert self._plan is not None and self._last_t is not None
             periods = int(round((t_s - self._last_t) / self.sample_time_s))
             plan = self._shifted(self._plan, max(periods, 0))
-        # A cold start goes on over as many steps as it needs, a few iterations a step.
+        # A cold start on the exact Hessian goes on over as many steps as it needs, a few
+        # iterations a step; one on Gauss-Newton (2 ms an iteration) converges in its first.
         starting = self._cold_iterations_left > 0
         if starting:
-            max_iterations = min(self._cold_iterations_left, s.cold_start_step_iterations)
+            exact_start = s.hessian == "exact" or (s.hessian == "auto" and self._cold_exact)
+            per_step = s.cold_start_step_iterations if exact_start else self._cold_iterations_left
+            max_iterations = min(self._cold_iterations_left, per_step)
         else:
             max_iterations = max(s.max_sqp_iterations, s.sqp_iterations)
         self._align_angles(plan, measured)
@@ -879,8 +885,10 @@ class NonlinearMpc:
         converged = False
         while done < max_iterations:
             # Gauss-Newton neglects the dynamics' curvature weighted by the multipliers; far from a
-            # solution (large steps: a cold start, an inverted vehicle) that term decides convergence.
-            exact = s.hessian == "exact" or (s.hessian == "auto" and (starting or self._far))
+            # solution that term decides convergence: from the first iteration of a cold start from
+            # a large tilt (upside down), elsewhere after a large input step.
+            far = self._cold_exact if starting else self._far
+            exact = s.hessian == "exact" or (s.hessian == "auto" and far)
             outcome = self._sqp_iteration(accepted or plan, measured, target, warm_y, exact)
             if isinstance(outcome, str):
                 failure = outcome

@@ -1,6 +1,7 @@
-"""Benchmark: the NMPC's real-time iteration (OSQP) against the report authors' NMPC (CasADi Opti + IPOPT).
+"""Benchmark: the NMPC's real-time iteration (DAQP on the condensed QP) against its own earlier
+method (OSQP on the sparse QP) and the report authors' NMPC (CasADi Opti + IPOPT).
 
-Both controllers fly the same scenarios on the same nonlinear plant (quadmpc.launch.closed_loop's Plant,
+Every controller flies the same scenarios on the same nonlinear plant (quadmpc.launch.closed_loop's Plant,
 RK45 per Ts as the course does), with the same OCP: N = 40, RK4 over Ts, 0 <= u_i <= 1.5, the
 report's weights on x, y, z, yaw and the same input penalty, cost on x_1..x_N. The peer is the
 authors' formulation: CasADi Opti (MX), multiple shooting, IPOPT at tol 1e-3, warm-started from
@@ -8,7 +9,8 @@ its previous solution shifted. Time per control step is wall time around `step` 
 controller does: linearisation, QP set-up and solve), median and p99; tracking error is the RMS
 of the 3-D position error over the run.
 
-CasADi is only this benchmark's peer; the product never imports it.
+CasADi is only this benchmark's peer (the `bench` extra; left out when not installed); the product
+never imports it.
 
     python -m quadmpc.launch.bench.bench_nmpc [--quick]
 """
@@ -193,38 +195,75 @@ def fly_side_by_side(
     return results
 
 
+OURS = "nmpc-rti-daqp"
+"""The NMPC as it flies by default: the condensed QP on DAQP, the cold start 3 iterations a step."""
+
+
+def nmpc_peers(config: Config) -> dict[str, Any]:
+    """The NMPC's own methods, all in the base install: the default, the same QP method with the
+    cold start in one step, and the method before (the sparse QP on OSQP, every cold start exact
+    and in one step)."""
+    ts = config.autopilot.sample_time_s
+    one_step = {"cold_start_step_iterations": max(config.nmpc.cold_start_iterations, 1)}
+    return {
+        OURS: NonlinearMpc(config.vehicle, config.nmpc, ts),
+        "nmpc-daqp-cold-in-one-step": NonlinearMpc(config.vehicle, config.replace("nmpc", **one_step).nmpc, ts),
+        "nmpc-rti-osqp (before)": NonlinearMpc(
+            config.vehicle, config.replace("nmpc", qp_solver="osqp", exact_hessian_tilt_rad=0.0, **one_step).nmpc, ts
+        ),
+    }
+
+
+def ipopt_peers(config: Config, quick: bool) -> dict[str, Any]:
+    """The authors' formulation on CasADi + IPOPT (the `bench` extra); none without CasADi."""
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        print("(CasADi not installed: the IPOPT peers are left out; pip install -e '.[bench]' adds them)")
+        return {}
+    ts = config.autopilot.sample_time_s
+    peers: dict[str, Any] = {"ipopt-mx (authors)": IpoptNmpc(config.vehicle, config.nmpc, ts, expand=False)}
+    if not quick:
+        peers["ipopt-sx-expanded"] = IpoptNmpc(config.vehicle, config.nmpc, ts, expand=True)
+    return peers
+
+
 def run(quick: bool = False) -> dict[str, Any]:
-    """NMPC (RTI + OSQP) against CasADi + IPOPT (MX as the authors wrote it, and SX-expanded), same run."""
+    """The NMPC's methods side by side, and CasADi + IPOPT (MX as the authors wrote it, and
+    SX-expanded) when installed, in the same run on the same plants."""
     config = Config()
     # recover-inverted: the peer starts from the authors' guess (the measured state, hover thrust);
     # from it IPOPT stays at the inverted stationary point and falls (see autopilot/nmpc.py).
     scenarios = [("step", 10.0)] if quick else [("step", 10.0), ("mpc-path", 40.0), ("recover-inverted", 30.0)]
-    peers: dict[str, Any] = {
-        "nmpc-rti-osqp": NonlinearMpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s),
-        "ipopt-mx (authors)": IpoptNmpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s, expand=False),
-    }
-    if not quick:
-        peers["ipopt-sx-expanded"] = IpoptNmpc(config.vehicle, config.nmpc, config.autopilot.sample_time_s, expand=True)
+    peers = nmpc_peers(config) | ipopt_peers(config, quick)
     results: dict[str, Any] = {}
     for scenario, duration in scenarios:
         row = fly_side_by_side(peers, config, scenario, duration)
-        ours = row["nmpc-rti-osqp"]
+        ours = row[OURS]
         for name, other in row.items():
-            if name == "nmpc-rti-osqp":
+            if name == OURS:
                 continue
             other["speedup_of_nmpc_median"] = other["median_ms"] / ours["median_ms"]
+            other["speedup_of_nmpc_p99"] = other["p99_ms"] / ours["p99_ms"]
+            other["speedup_of_nmpc_max"] = other["max_ms"] / ours["max_ms"]
             other["nmpc_error_ratio"] = ours["rms_position_error_m"] / other["rms_position_error_m"]
+        ours["cold_start_steps"] = peers[OURS].cold_start_steps
+        ours["qp_fallbacks"] = peers[OURS].qp_fallbacks
         results[scenario] = row
-        print(f"== {scenario} ({duration:.0f} s, {ours['steps']} steps)")
+        print(
+            f"== {scenario} ({duration:.0f} s, {ours['steps']} steps; the cold start took "
+            f"{ours['cold_start_steps']} steps, DAQP failures solved by OSQP: {ours['qp_fallbacks']})"
+        )
         for name, r in row.items():
             extra = ""
             if "speedup_of_nmpc_median" in r:
                 extra = (
-                    f"  nmpc is {r['speedup_of_nmpc_median']:.1f}x faster (median), "
-                    f"error ratio nmpc/peer {r['nmpc_error_ratio']:.3f}"
+                    f"  ours is {r['speedup_of_nmpc_median']:.1f}x / {r['speedup_of_nmpc_p99']:.1f}x / "
+                    f"{r['speedup_of_nmpc_max']:.1f}x faster (median / p99 / max), "
+                    f"error ratio ours/peer {r['nmpc_error_ratio']:.3f}"
                 )
             print(
-                f"{name:22s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.2f} ms  "
+                f"{name:27s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.2f} ms  "
                 f"rms error {r['rms_position_error_m']:.4f} m  max tilt {r['max_tilt_deg']:.1f} deg  "
                 f"final |roll| {r['final_abs_roll_deg']:.1f} deg  "
                 f"fallbacks {r['fallbacks']}{extra}"
