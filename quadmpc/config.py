@@ -475,10 +475,10 @@ class NmpcSettings:
     a cold start from beyond exact_hessian_tilt_rad and after an iteration whose input step exceeded
     exact_hessian_step, else Gauss-Newton."""
     exact_hessian_tilt_rad: float = bounded(0.5, 0.0, math.pi)
-    """auto: a cold start from a roll or pitch beyond this (from upright, in radians) uses the
-    exact Hessian throughout; one from nearer upright uses Gauss-Newton, which converges there in
-    the same few iterations at a third of the cost (the curvature is a third of an exact one's
-    time). [0, pi]: 0 = every cold start exact."""
+    """A cold start from a tilt (from upright, in radians) of this or more begins from the righting
+    trajectory and (auto) uses the exact Hessian throughout; one from nearer upright begins from
+    the measured state held at hover thrust and runs Gauss-Newton, which converges there in the
+    same few iterations at a third of the cost. [0, pi]: 0 = every cold start as from upside down."""
     exact_hessian_step: float = bounded(0.3, 0.0, 10.0)
     """auto: |du|_inf (rotor command units) above which the next iteration uses the exact Hessian.
     [0, 10]: the commands span 1.5."""

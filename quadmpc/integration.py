@@ -1,6 +1,7 @@
 """The project's one Runge-Kutta 4, for x_dot = f(x, u) with the input held over the step.
 
-`rk4_step` is the only place the method is written. The simulator (sitl/integrators.py) applies
+`rk4_step` is the only place the method is written (and `rk4_steps_gradient` its adjoint, the
+stages backwards). The simulator (sitl/integrators.py) applies
 it to quadmpc.vehicle.dynamics on one state; the NMPC (autopilot/control/nmpc.py) to
 quadmpc.vehicle.batched_derivative on a batch of states, and, through `rk4_steps_with_jacobians`,
 to the model together with its variational equations, which gives the exact Jacobians of the
@@ -98,3 +99,53 @@ def rk4_steps_with_jacobians(
 
     end = rk4_steps(variational, _Tangent(x, seed), u, duration_s, n_steps)
     return end.x, end.sensitivity[..., :n].copy(), end.sensitivity[..., n:].copy()
+
+
+def rk4_steps_gradient(
+    f_and_jacobians: DerivativeAndJacobians,
+    x: FloatArray,
+    u: FloatArray,
+    duration_s: float,
+    n_steps: int,
+    weights: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """The gradient of weights . x_end over (x0, u) for rk4_steps: (d/dx0 (..., n), d/du (..., m)).
+
+    Reverse mode through rk4_step's four stages (its adjoint: the stages written backwards, each
+    stage's Jacobians at its own point, as rk4_steps_with_jacobians' tangent takes them): equal to
+    weights' [dx_end/dx0, dx_end/du] to rounding, without carrying the (n, n + m) sensitivities
+    through the stages, for when only a weighted sum of the end state is wanted (the NMPC's
+    Lagrangian, weighted by its multipliers, at many points).
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    dt = duration_s / n_steps
+    tape = []
+    for _ in range(n_steps):
+        k1, a1, b1 = f_and_jacobians(x, u)
+        k2, a2, b2 = f_and_jacobians(x + 0.5 * dt * k1, u)
+        k3, a3, b3 = f_and_jacobians(x + 0.5 * dt * k2, u)
+        k4, a4, b4 = f_and_jacobians(x + dt * k3, u)
+        tape.append(((a1, b1), (a2, b2), (a3, b3), (a4, b4)))
+        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def transposed(jacobian: FloatArray, v: FloatArray) -> FloatArray:
+        return np.einsum("...ij,...i->...j", jacobian, v)
+
+    x_bar = np.array(weights, dtype=float)
+    u_bar = np.zeros(u.shape)
+    for stages in reversed(tape):
+        # x_end = x + dt/6 (k1 + 2 k2 + 2 k3 + k4); k_i = f(z_i) with z_1 = x, z_2 = x + dt/2 k_1,
+        # z_3 = x + dt/2 k_2, z_4 = x + dt k_3: the weights of the k_i, then each stage backwards.
+        k_bar = [dt / 6.0 * x_bar, dt / 3.0 * x_bar, dt / 3.0 * x_bar, dt / 6.0 * x_bar]
+        into_previous = (0.5 * dt, 0.5 * dt, dt)  # z_{i+1} = x + c_i k_i
+        total = x_bar.copy()
+        for i in (3, 2, 1, 0):
+            a, b = stages[i]
+            z_bar = transposed(a, k_bar[i])
+            u_bar += transposed(b, k_bar[i])
+            total += z_bar
+            if i:
+                k_bar[i - 1] = k_bar[i - 1] + into_previous[i - 1] * z_bar
+        x_bar = total
+    return x_bar, u_bar

@@ -24,6 +24,7 @@ from autopilot.control.nmpc import (
 )
 from quadmpc.config import Config, ConfigError, NmpcSettings, build_section
 from quadmpc.integration import rk4_step as reference_rk4_step
+from quadmpc.integration import rk4_steps_gradient
 from quadmpc.launch.closed_loop import run_closed_loop
 from quadmpc.metrics import wrap_angle
 from quadmpc.scenarios import Reference, make_scenario
@@ -106,6 +107,29 @@ def test_rk4_jacobians_equal_central_differences(substeps: int) -> None:
         e[j] = h
         fd = (prediction(PARAMS, x, u + e, TS, substeps) - prediction(PARAMS, x, u - e, TS, substeps)) / (2 * h)
         np.testing.assert_allclose(b[:, :, j], fd, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_rk4_gradient_equals_central_differences_of_the_weighted_end_state(substeps: int) -> None:
+    """Reverse mode through the RK4 (the NMPC's curvature) against differences of w . F itself."""
+    x, u = random_points(4, 8)
+    weights = np.random.default_rng(5).normal(size=(8, 12))
+    g_x, g_u = rk4_steps_gradient(lambda s, v: batched_dynamics(PARAMS, s, v), x, u, TS, substeps, weights)
+
+    def weighted(xx: np.ndarray, uu: np.ndarray) -> np.ndarray:
+        return np.sum(weights * prediction(PARAMS, xx, uu, TS, substeps), axis=1)
+
+    h = 1e-6
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = h
+        fd = (weighted(x + e, u) - weighted(x - e, u)) / (2 * h)
+        np.testing.assert_allclose(g_x[:, j], fd, rtol=1e-6, atol=1e-6)
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = h
+        fd = (weighted(x, u + e) - weighted(x, u - e)) / (2 * h)
+        np.testing.assert_allclose(g_u[:, j], fd, rtol=1e-6, atol=1e-6)
 
 
 def test_jacobian_pattern_covers_every_nonzero() -> None:

@@ -9,8 +9,10 @@ The optimal control problem (the report's equation 24, with the stage cost on x_
 with l(u) = r |u - u_s|^2 (default) or the authors' r (u1 + u2 + u3 + u4)^2.
 
 It is solved by SQP on the multiple-shooting formulation: each iteration linearises F along the
-current guess (analytic RK4 Jacobians, vectorised over the horizon) and solves one sparse QP in the
-step (dx_0..dx_N, du_0..du_{N-1}) with OSQP, whose sparsity pattern is built once; only the values
+current guess (analytic RK4 Jacobians, vectorised over the horizon) and solves one QP in the step
+(dx_0..dx_N, du_0..du_{N-1}): by default condensed onto du (autopilot.control.condensed_qp) and
+solved exactly by DAQP, warm-started from the shifted working set; where DAQP fails (or with
+qp_solver = "osqp") the sparse QP on OSQP, whose sparsity pattern is built once; only the values
 of A (the RK4 Jacobians), q, l, u (and P, see below) are updated. One iteration per control step
 (a real-time iteration) from the previous solution shifted, warm-started with its shifted duals.
 
@@ -26,8 +28,11 @@ region on the roll and pitch steps keeps each linearisation where sin and cos ar
 Being inverted (roll = pi) is a legitimate state here (theta_dot = omega, R = Rx Ry Rz), but a
 step linearised there is blind: dv_z/dalpha = -F sin(alpha) cos(beta) / m = 0, so rolling looks
 useless and the symmetric "fall with the rotors off" trajectory is a stationary point (IPOPT,
-started there, stays there too). A cold start therefore begins from a feasible guess flown by a
-simple righting law (the nodes see a turning vehicle), iterated until converged.
+started there, stays there too). A cold start from a large tilt therefore begins from a feasible
+guess flown by a simple righting law (the nodes see a turning vehicle) and runs on the exact
+Hessian, a few iterations a control step (cold_start_step_iterations: its 10-15 iterations would
+not fit one step's budget), each step flying its iterate, until converged; one from near upright
+begins from the measured state held at hover thrust and converges on Gauss-Newton in its first step.
 
 Optionally (offset_free) a common rotor bias is estimated with the z subsystem's Kalman filter of
 autopilot.control.estimator, and the model applies u + d.
@@ -68,7 +73,7 @@ from autopilot.control.estimator import (
 )
 from autopilot.control.protocol import ControlStep, StepStatus
 from quadmpc.config import Config, EstimatorSettings, NmpcSettings
-from quadmpc.integration import rk4_steps, rk4_steps_with_jacobians
+from quadmpc.integration import rk4_steps, rk4_steps_gradient, rk4_steps_with_jacobians
 from quadmpc.linearisation import decompose
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import (
@@ -389,7 +394,7 @@ class _Plan:
 
 
 class NonlinearMpc:
-    """The Controller named "nmpc": SQP real-time iteration on the sparse multiple-shooting QP (OSQP)."""
+    """The Controller named "nmpc": SQP real-time iteration on the multiple-shooting QP (DAQP, condensed; OSQP)."""
 
     name = "nmpc"
 
@@ -607,6 +612,14 @@ class NonlinearMpc:
             x[k + 1] = prediction(self.params, x[k : k + 1], u[k : k + 1], ts, self.settings.rk4_substeps)[0]
         return _Plan(x=x, u=u, y=None)
 
+    def _held_guess(self, measured: FloatArray) -> _Plan:
+        """The first guess of a cold start from near upright: the measured state held at hover
+        thrust (the authors' guess). Gauss-Newton converges from it as from the righting
+        trajectory, in the same iterations, and it costs nothing to build (the righting
+        trajectory's 40 sequential RK4 steps take 4-5 ms)."""
+        n = self.settings.horizon
+        return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
+
     @staticmethod
     def _righting_goal(measured: FloatArray, target: FloatArray) -> FloatArray:
         """The target with roll and pitch at the nearest multiple of 2 pi (a tie at pi goes to 0)."""
@@ -805,28 +818,35 @@ class NonlinearMpc:
     ) -> FloatArray | None:
         """-sum_i y_i d2F_i/dw2 per stage over w = (omega, alpha, beta, u), convexified with the cost.
 
-        The second derivatives are forward differences of the analytic RK4 Jacobians (9 perturbed
-        copies of the horizon, one batched call). The block plus the cost's own block is projected
-        onto the positive semidefinite cone (eigenvalues clipped at `regularisation`), so the QP
-        stays convex. Returns what to add to P's base blocks, or None if not finite.
+        The second derivatives are forward differences of the gradient of y'F, by reverse mode
+        through the RK4 (quadmpc.integration.rk4_steps_gradient: the Jacobians are not formed),
+        at the horizon and 9 perturbed copies of it, in one batched call. The block plus the cost's
+        own block is projected onto the positive semidefinite cone (eigenvalues clipped at
+        `regularisation`), so the QP stays convex. Returns what to add to P's base blocks, or None
+        if not finite.
         """
         s, n = self.settings, self.settings.horizon
         y_dyn = y[NX : NX * (n + 1)].reshape(n, NX)
         n_c = len(CURVED_STATES) + NU
-        jac = np.concatenate([a_step[:, :, CURVED_STATES], b_step], axis=2)  # (N, 12, 9)
-        g0 = np.einsum("kij,ki->kj", jac, y_dyn)
         eps = 1e-6
-        xs = np.repeat(x_bar[None, :-1], n_c, axis=0)  # (9, N, 12)
-        us = np.repeat(u_bar[None], n_c, axis=0)  # (9, N, 4)
+        # Copy 0 is the horizon itself, copy 1 + d is moved by eps along curved variable d.
+        xs = np.repeat(x_bar[None, :-1], n_c + 1, axis=0)  # (10, N, 12)
+        us = np.repeat(u_bar[None], n_c + 1, axis=0)  # (10, N, 4)
         for d, i in enumerate(CURVED_STATES):
-            xs[d, :, i] += eps
+            xs[1 + d, :, i] += eps
         for j in range(NU):
-            us[len(CURVED_STATES) + j, :, j] += eps
-        _, a_p, b_p = prediction_and_jacobians(
-            self.params, xs.reshape(-1, NX), us.reshape(-1, NU), self.sample_time_s, s.rk4_substeps
+            us[1 + len(CURVED_STATES) + j, :, j] += eps
+        weights = np.broadcast_to(y_dyn, (n_c + 1, n, NX)).reshape(-1, NX)
+        g_x, g_u = rk4_steps_gradient(
+            lambda v, w: batched_dynamics(self.params, v, w),
+            xs.reshape(-1, NX),
+            us.reshape(-1, NU),
+            self.sample_time_s,
+            s.rk4_substeps,
+            weights,
         )
-        jac_p = np.concatenate([a_p[:, :, CURVED_STATES], b_p], axis=2).reshape(n_c, n, NX, n_c)
-        g_p = np.einsum("dkij,ki->dkj", jac_p, y_dyn)  # (9, N, 9)
+        g = np.concatenate([g_x[:, CURVED_STATES], g_u], axis=1).reshape(n_c + 1, n, n_c)
+        g0, g_p = g[0], g[1:]  # (N, 9), (9, N, 9)
         hess = -np.transpose(g_p - g0[None], (1, 2, 0)) / eps  # (N, 9, 9): [k, j, d]
         hess = 0.5 * (hess + np.transpose(hess, (0, 2, 1)))
         if not np.all(np.isfinite(hess)):
@@ -857,10 +877,10 @@ class NonlinearMpc:
 
         cold = self._plan is None or self._last_t is None or t_s < self._last_t
         if cold:
-            plan = self._cold_guess(measured, target)
             self._cold_iterations_left = max(s.cold_start_iterations, s.sqp_iterations)
             tilt = math.acos(max(-1.0, min(1.0, math.cos(measured[I_ALPHA]) * math.cos(measured[I_BETA]))))
             self._cold_exact = tilt >= s.exact_hessian_tilt_rad
+            plan = self._cold_guess(measured, target) if self._cold_exact else self._held_guess(measured)
         else:
             assert self._plan is not None and self._last_t is not None
             periods = int(round((t_s - self._last_t) / self.sample_time_s))
