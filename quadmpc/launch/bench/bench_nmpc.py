@@ -185,6 +185,9 @@ def fly_side_by_side(
             "median_ms": float(np.median(ms)),
             "p99_ms": float(np.percentile(ms, 99)),
             "max_ms": float(ms.max()),
+            # The first step is the cold start (no plan to shift): the steps after it apart.
+            "p99_after_first_ms": float(np.percentile(ms[1:], 99)) if ms.size > 1 else float("nan"),
+            "first_ms": float(ms[0]),
             "rms_position_error_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
             "final_error_m": [float(v) for v in err[-1]],
             "max_tilt_deg": float(np.degrees(np.max(np.abs(states[name][:, 3:5])))),
@@ -264,6 +267,7 @@ def run(quick: bool = False) -> dict[str, Any]:
                 )
             print(
                 f"{name:27s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.2f} ms  "
+                f"(first {r['first_ms']:6.2f} ms, p99 after it {r['p99_after_first_ms']:6.2f} ms)  "
                 f"rms error {r['rms_position_error_m']:.4f} m  max tilt {r['max_tilt_deg']:.1f} deg  "
                 f"final |roll| {r['final_abs_roll_deg']:.1f} deg  "
                 f"fallbacks {r['fallbacks']}{extra}"
