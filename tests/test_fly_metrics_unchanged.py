@@ -5,8 +5,11 @@ scenario, flown in lockstep through the three processes before the restructuring
 deterministic, so the same flight must give the same numbers to 1e-9 (the NMPC's inverted
 recovery amplifies rounding to parts in a thousand, and is held as test_metrics_unchanged says;
 the NMPC flies the settings it was recorded with, RECORDED_NMPC).
-CI flies a representative set (each controller on the "MPC" path, and the flights that stress
-the fallbacks); `QUADMPC_ALL_FLIGHTS=1` flies the whole table.
+CI flies a representative set (each controller on the "MPC" path, the offset-free regulation
+with its one fallback, and the NMPC's recovery; the linear MPC's 4.9 km fall from upside down,
+150 fallbacks and the slowest at 15 s, is held in-process by test_metrics_unchanged, as the
+offset-free one's is);
+`QUADMPC_ALL_FLIGHTS=1` flies the whole table.
 """
 
 from __future__ import annotations
@@ -27,7 +30,6 @@ FLIGHTS = [
     ("offset-free", "mpc-path"),
     ("nmpc", "mpc-path"),
     ("offset-free", "regulation"),
-    ("lmpc", "recover-inverted"),
     ("nmpc", "recover-inverted"),
 ]
 if os.environ.get("QUADMPC_ALL_FLIGHTS"):

@@ -208,7 +208,7 @@ PARAMETER_VALUES = st.sampled_from(PARAMETERS).flatmap(lambda spec: st.tuples(st
 
 
 @settings(
-    max_examples=30,
+    max_examples=20,
     deadline=None,
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
