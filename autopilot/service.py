@@ -32,7 +32,13 @@ from autopilot.mavlink.hil_link import actuator_controls_message, autopilot_hear
 from autopilot.realtime import BudgetAccount, BudgetedController, StepAlarm
 from quadmpc.config import Config
 from quadmpc.flight_record import DISTURBANCE_AXES
-from quadmpc.mavlink_transport import AUTOPILOT_COMPONENT_ID, Address, UdpMavlinkEndpoint, prepare_for_real_time
+from quadmpc.mavlink_transport import (
+    AUTOPILOT_COMPONENT_ID,
+    Address,
+    CollectorPace,
+    UdpMavlinkEndpoint,
+    prepare_for_real_time,
+)
 from quadmpc.service_shell import StopFlag, StopRequested, open_telemetry, save_record
 from quadmpc.vehicle import N_ROTORS, N_STATES, FloatArray
 
@@ -217,6 +223,8 @@ class AutopilotService:
         self._feedback = not options.lockstep and config.autopilot.feedback_law
         """Real time: answer control instants from the controller's prepared feedback law."""
         self._grace_s = 0.0 if options.lockstep else config.autopilot.answer_grace_s
+        self.collector: CollectorPace | None = None
+        """Real time, set by the process: Python's collector runs after the answers, not in their path."""
         """Real time: how long a control answer's receiver gets before the work after it."""
         self._held_message: tuple[FloatArray, bool, Any] | None = None
         """The held command's answer message, and the command array and armed state it was built for."""
@@ -293,6 +301,7 @@ class AutopilotService:
             self.core.observe(t_us, state)
             self._apply_ground_control(t_us, state)
             self._after_answer()
+            self._collect()
             return
         state = course_state(fields, self.home, self.previous_state)
         self.previous_state = state
@@ -331,6 +340,13 @@ class AutopilotService:
             self._answer_control(t_us, sender, state, decision, time.perf_counter() - tic)
         if self._feedback:
             self.core.prepare_next()
+        self._collect()
+
+    def _collect(self) -> None:
+        """The state's answer and everything after it are done: the collector's turn (real time;
+        not from the alarm's handler, which may be standing in for a step still running)."""
+        if self.collector is not None and not self._in_alarm:
+            self.collector.after_answer()
 
     def _held_answer(self, t_us: int) -> Any:
         """HIL_ACTUATOR_CONTROLS of the held command for the state at t_us. Nine states in ten
@@ -697,6 +713,8 @@ def run_autopilot(
     refused = prepare_for_real_time(0 if options.lockstep else config.autopilot.realtime_priority)
     if refused is not None:
         print(f"autopilot: no real-time priority ({refused}): scheduled as any process", file=err, flush=True)
+    if not options.lockstep:
+        service.collector = CollectorPace()
     with service.stop.installed():
         try:
             service.run()
@@ -708,4 +726,6 @@ def run_autopilot(
                 service.record.save(options.record_path, counters, name)
             print(f"autopilot: counters { ({k: v for k, v in counters.items() if v}) }", file=err, flush=True)
             service.close()
+            if service.collector is not None:
+                service.collector.close()
     return 0

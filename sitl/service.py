@@ -49,6 +49,7 @@ from quadmpc.config import Config
 from quadmpc.mavlink_transport import (
     SITL_COMPONENT_ID,
     Address,
+    CollectorPace,
     UdpMavlinkEndpoint,
     hold_cpu_wakeup_latency,
     mavlink2,
@@ -841,6 +842,14 @@ class SitlService:
             self._advance()
 
     def run_realtime(self) -> None:
+        # Python's collector runs once every answer is in, not while a state waits for one.
+        collector = CollectorPace()
+        try:
+            self._run_realtime(collector)
+        finally:
+            collector.close()
+
+    def _run_realtime(self, collector: CollectorPace) -> None:
         # Wait (as lockstep does) for the first answers, so nobody's vehicle falls before take-off.
         latency = self._answer_in_lockstep()
         self._rows(latency)
@@ -876,6 +885,7 @@ class SitlService:
                         answered += 1
                         if answered == self.count:
                             self._flush_telemetry()  # all in: Zenoh's turn while the period runs out
+                            collector.after_answer()
                 now = time.monotonic()
                 if now >= deadline:
                     break
