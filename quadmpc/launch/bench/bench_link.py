@@ -282,7 +282,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "where_the_time_goes_s": accounted,
         "unaccounted_s": loop_wall - sum(accounted.values()),
     }
-    rt_duration = 5.0 if quick else 20.0
+    rt_duration = 5.0 if quick else 40.0  # 200 control instants: the p99 is not the second-worst
     for suffix, priority, law, grace in REALTIME_FLIGHTS:
         s_rt, a_rt = fly_parts(rt_duration, "realtime", 1.0, priority, law, grace)
         result.update({f"{k}{suffix}": v for k, v in realtime_latency(s_rt, a_rt).items()})
