@@ -393,6 +393,18 @@ class _Plan:
     """DAQP's working set on the condensed QP (qp_solver = "daqp"), a warm start once shifted."""
 
 
+@dataclass(frozen=True)
+class _QpAnswer:
+    """One SQP iteration's QP solved: the step dz in the sparse QP's variables, its multipliers y,
+    DAQP's working set (None from OSQP), the solver's iterations and seconds."""
+
+    dz: FloatArray
+    y: FloatArray
+    working_set: NDArray[np.int32] | None
+    iterations: int
+    seconds: float
+
+
 class NonlinearMpc:
     """The Controller named "nmpc": SQP real-time iteration on the multiple-shooting QP (DAQP, condensed; OSQP)."""
 
@@ -435,9 +447,9 @@ class NonlinearMpc:
         self._p_is_base = True
         self._condensed = CondensedQp(self.settings.horizon, NX, NU, (I_ALPHA, I_BETA))
         self.qp_fallbacks = 0
-        self.last_qp_failure: str | None = None
-        self._last_working_set: NDArray[np.int32] | None = None
         """SQP iterations whose condensed QP DAQP did not solve, solved by OSQP instead."""
+        self.last_qp_failure: str | None = None
+        """Why DAQP last failed (DAQP's exit flag)."""
         self._pending = PendingSamples()
         self._state_filter = self._make_state_filter(state_filter_noise, estimator_settings)
         self._bias_estimator = self._make_bias_estimator(estimator_settings) if self._state_filter is None else None
@@ -725,22 +737,21 @@ class NonlinearMpc:
         curvature = None
         if exact_hessian and warm_y is not None:
             curvature = self._lagrangian_curvature(plan_lin.x, plan_lin.u, a_step, b_step, warm_y)
-        solved: tuple[FloatArray, FloatArray, int, float] | str | None = None
+        solved: _QpAnswer | str | None = None
         if s.qp_solver == "daqp":
             solved = self._condensed_step(plan_lin, x_next, a_step, b_step, measured, q, lo, hi, curvature)
         if solved is None:
-            solved = self._sparse_step(plan_lin, a_step, b_step, q, lo, hi, curvature, warm_y)
+            solved = self._sparse_step(a_step, b_step, q, lo, hi, curvature, warm_y)
         if isinstance(solved, str):
             return solved
-        dz, y, iterations, seconds = solved
-        if not np.all(np.isfinite(dz)):
+        if not np.all(np.isfinite(solved.dz)):
             return "non-finite QP solution"
-        dx = dz[: self.qp.n_x].reshape(s.horizon + 1, NX)
-        du = dz[self.qp.n_x :].reshape(s.horizon, NU)
-        new = _Plan(x=plan_lin.x + dx, u=np.clip(plan_lin.u + du, *bounds), y=y, working_set=self._last_working_set)
+        dx = solved.dz[: self.qp.n_x].reshape(s.horizon + 1, NX)
+        du = solved.dz[self.qp.n_x :].reshape(s.horizon, NU)
+        new = _Plan(x=plan_lin.x + dx, u=np.clip(plan_lin.u + du, *bounds), y=solved.y, working_set=solved.working_set)
         if np.max(np.abs(new.x)) > s.divergence_bound:
             return "predicted states beyond divergence_bound"
-        return new, float(np.max(np.abs(du))), iterations, seconds
+        return new, float(np.max(np.abs(du))), solved.iterations, solved.seconds
 
     def _condensed_step(
         self,
@@ -753,9 +764,9 @@ class NonlinearMpc:
         lo: FloatArray,
         hi: FloatArray,
         curvature: FloatArray | None,
-    ) -> tuple[FloatArray, FloatArray, int, float] | None:
-        """The QP condensed and solved by DAQP: (dz, y, iterations, s), or None if DAQP failed
-        (counted in qp_fallbacks; the sparse QP on OSQP then takes the iteration)."""
+    ) -> _QpAnswer | None:
+        """The QP condensed and solved by DAQP, or None if DAQP failed (counted in qp_fallbacks;
+        the sparse QP on OSQP then takes the iteration)."""
         n, n_eq = self.settings.horizon, self.qp.n_x
         tic = time.perf_counter()
         solution = self._condensed.solve(
@@ -773,14 +784,12 @@ class NonlinearMpc:
         if solution.status != "solved":
             self.qp_fallbacks += 1
             self.last_qp_failure = solution.detail
-            self._last_working_set = None
             return None
-        self._last_working_set = solution.working_set
-        return np.concatenate([solution.dx.ravel(), solution.du.ravel()]), solution.y, solution.iterations, seconds
+        dz = np.concatenate([solution.dx.ravel(), solution.du.ravel()])
+        return _QpAnswer(dz, solution.y, solution.working_set, solution.iterations, seconds)
 
     def _sparse_step(
         self,
-        plan: _Plan,
         a_step: FloatArray,
         b_step: FloatArray,
         q: FloatArray,
@@ -788,10 +797,9 @@ class NonlinearMpc:
         hi: FloatArray,
         curvature: FloatArray | None,
         warm_y: FloatArray | None,
-    ) -> tuple[FloatArray, FloatArray, int, float] | str:
-        """The sparse multiple-shooting QP on OSQP: (dz, y, iterations, s) or a failure text."""
+    ) -> _QpAnswer | str:
+        """The sparse multiple-shooting QP on OSQP, or a failure text."""
         s = self.settings
-        self._last_working_set = None
         updates = {"q": q, "l": lo, "u": hi, "Ax": self.qp.constraint_values(a_step, b_step)}
         if curvature is not None:
             updates["Px"] = self.qp.hessian_values(curvature)
@@ -811,7 +819,9 @@ class NonlinearMpc:
         )
         if info.status_val not in _ACCEPTED_STATUS and not inexact_ok:
             return f"QP status {info.status}"
-        return np.asarray(result.x, dtype=float), np.array(result.y, dtype=float), int(info.iter), seconds
+        return _QpAnswer(
+            np.asarray(result.x, dtype=float), np.array(result.y, dtype=float), None, int(info.iter), seconds
+        )
 
     def _lagrangian_curvature(
         self, x_bar: FloatArray, u_bar: FloatArray, a_step: FloatArray, b_step: FloatArray, y: FloatArray
@@ -878,6 +888,7 @@ class NonlinearMpc:
         cold = self._plan is None or self._last_t is None or t_s < self._last_t
         if cold:
             self._cold_iterations_left = max(s.cold_start_iterations, s.sqp_iterations)
+            self.cold_start_steps = 0
             tilt = math.acos(max(-1.0, min(1.0, math.cos(measured[I_ALPHA]) * math.cos(measured[I_BETA]))))
             self._cold_exact = tilt >= s.exact_hessian_tilt_rad
             plan = self._cold_guess(measured, target) if self._cold_exact else self._held_guess(measured)
