@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -27,41 +26,9 @@ from sitl.service import Simulator
 
 ROOT = Path(__file__).resolve().parent.parent
 
-SLOW_PLUGIN = textwrap.dedent(
-    '''
-    """Hover thrust, but two steps take longer than the control period (0.2 s)."""
-    import time
-
-    import numpy as np
-
-    from autopilot.control.protocol import ControlStep
-    from quadmpc.vehicle import hover_trim
-
-
-    class SlowAtTimes:
-        name = "slow"
-
-        def __init__(self, config):
-            self.hover = np.full(4, hover_trim(config.vehicle))
-
-        def step(self, t_s, measured_state, reference):
-            if abs(t_s - 1.0) < 1e-6:
-                time.sleep(0.3)
-            return ControlStep(rotor_command=self.hover, status="optimal", iterations=0, solve_time_s=0.0)
-
-        def reset(self):
-            pass
-
-
-    def make(config):
-        return SlowAtTimes(config)
-    '''
-)
-
 
 @pytest.mark.slow
 def test_status_measures_link_health_and_deadline_misses(tmp_path: Path) -> None:
-    (tmp_path / "slow_plugin.py").write_text(SLOW_PLUGIN)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(ZenohSettings(mode="peer", listen=(endpoint,)))
     statuses: list[dict] = []
@@ -84,7 +51,16 @@ def test_status_measures_link_health_and_deadline_misses(tmp_path: Path) -> None
     sim_link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, SITL_COMPONENT_ID)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path)])}
     autopilot = subprocess.Popen(
-        [sys.executable, "-m", "quadmpc", "autopilot", "--controller", "slow_plugin:make", "--scenario", "hover"]
+        [
+            sys.executable,
+            "-m",
+            "quadmpc",
+            "autopilot",
+            "--controller",
+            "tests.slow_controllers:make_slow",
+            "--scenario",
+            "hover",
+        ]
         + ["--clock", "realtime", "--sim-port", str(sim_link.address[1]), "--no-gcs", "--zenoh-connect", endpoint],
         cwd=tmp_path,
         env=env,

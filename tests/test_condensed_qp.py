@@ -7,6 +7,9 @@ and the NMPC's own iteration counts.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
@@ -61,18 +64,24 @@ def sparse_answer(controller, a_step, b_step, q, lo, hi, curvature):
     return z.value, problem.value
 
 
-def condensed_answer(controller, plan, x0, x_next, a_step, b_step, q, lo, hi, curvature):
+@dataclass(frozen=True)
+class Condensed:
+    dx: np.ndarray
+    du: np.ndarray
+    y: np.ndarray
+    working_set: np.ndarray
+    iterations: int
+
+
+def condensed_answer(controller, plan, x0, x_next, a_step, b_step, q, lo, hi, curvature, working_set=None):
+    """The NMPC's own condensed step on this QP (as its SQP iteration calls it), in the sparse
+    QP's variables."""
+    warm = dataclasses.replace(plan, working_set=working_set)
+    answer = controller._condensed_step(warm, x_next, a_step, b_step, x0, q, lo, hi, curvature)
+    assert answer is not None, controller.last_qp_failure
     n, n_x = controller.settings.horizon, controller.qp.n_x
-    return controller._condensed.solve(
-        a_step,
-        b_step,
-        x_next - plan.x[1:],
-        x0 - plan.x[0],
-        controller.qp.stage_costs(q, curvature),
-        lo[n_x : n_x + 4 * n].reshape(n, 4),
-        hi[n_x : n_x + 4 * n].reshape(n, 4),
-        controller.settings.trust_region_rad,
-    )
+    dx, du = answer.dz[:n_x].reshape(n + 1, 12), answer.dz[n_x:].reshape(n, 4)
+    return Condensed(dx, du, answer.y, answer.working_set, answer.iterations)
 
 
 @pytest.mark.parametrize("curved", [False, True], ids=["gauss-newton", "exact-hessian"])
@@ -81,7 +90,6 @@ def test_condensed_solution_equals_the_sparse_qp(curved: bool) -> None:
     if curved:
         assert curvature is not None and np.max(np.abs(curvature)) > 1.0
     ours = condensed_answer(controller, plan, x0, x_next, a_step, b_step, q, lo, hi, curvature)
-    assert ours.status == "solved", ours.detail
     z_ref, cost_ref = sparse_answer(controller, a_step, b_step, q, lo, hi, curvature)
     qp, n = controller.qp, controller.settings.horizon
     du_ref = z_ref[qp.n_x :].reshape(n, 4)
@@ -111,20 +119,9 @@ def test_condensed_solution_equals_the_sparse_qp(curved: bool) -> None:
 def test_a_warm_start_from_the_answer_takes_no_more_iterations_and_gives_the_same_answer() -> None:
     controller, plan, x0, x_next, a_step, b_step, q, lo, hi, curvature = inverted_qp(True)
     cold = condensed_answer(controller, plan, x0, x_next, a_step, b_step, q, lo, hi, curvature)
-    n, n_x = controller.settings.horizon, controller.qp.n_x
-    warm = controller._condensed.solve(
-        a_step,
-        b_step,
-        x_next - plan.x[1:],
-        x0 - plan.x[0],
-        controller.qp.stage_costs(q, curvature),
-        lo[n_x : n_x + 4 * n].reshape(n, 4),
-        hi[n_x : n_x + 4 * n].reshape(n, 4),
-        controller.settings.trust_region_rad,
-        cold.working_set,
-    )
+    warm = condensed_answer(controller, plan, x0, x_next, a_step, b_step, q, lo, hi, curvature, cold.working_set)
     assert cold.iterations > 50  # the cold start adds its bounds one at a time
-    assert warm.status == "solved" and warm.iterations <= 2
+    assert warm.iterations <= 2
     np.testing.assert_allclose(warm.du, cold.du, atol=1e-9)
 
 

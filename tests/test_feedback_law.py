@@ -15,7 +15,6 @@ import re
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -276,51 +275,6 @@ def test_realtime_flight_with_the_law_off_answers_every_instant_with_the_step(tm
     assert steps >= 18 and not np.isfinite(error).any()
 
 
-SLOW_STEP_WITH_A_LAW = textwrap.dedent(
-    '''
-    """Hover thrust with a feedback law 0.01 above it; the step at 1.0 s takes 0.3 s."""
-    import time
-
-    import numpy as np
-
-    from autopilot.control.protocol import ControlStep, FeedbackLaw
-    from quadmpc.vehicle import hover_trim
-
-
-    class SlowBehindItsLaw:
-        name = "slow-law"
-
-        def __init__(self, config):
-            self.hover = np.full(4, hover_trim(config.vehicle))
-
-        def step(self, t_s, measured_state, reference):
-            if abs(t_s - 1.0) < 1e-6:
-                time.sleep(0.3)
-            return ControlStep(rotor_command=self.hover, status="optimal", iterations=0, solve_time_s=0.0)
-
-        def reset(self):
-            pass
-
-        def prepare_feedback(self, time_usec, reference):
-            return FeedbackLaw(
-                time_usec=time_usec,
-                reference=reference.as_vector(),
-                state=np.zeros(12),
-                command=self.hover + 0.01,
-                gain=np.zeros((4, 12)),
-                radius=np.full(12, 100.0),
-                rotor_bounds=(0.0, 1.5),
-                margin=np.zeros(0),
-                margin_gain=np.zeros((0, 12)),
-            )
-
-
-    def make(config):
-        return SlowBehindItsLaw(config)
-    '''
-)
-
-
 @pytest.mark.slow
 def test_a_step_running_late_behind_its_laws_answer_is_not_answered_again(tmp_path: Path) -> None:
     """Real time over UDP (the test is the simulator, 50 Hz): the law answers the instant at 1.0 s
@@ -328,11 +282,18 @@ def test_a_step_running_late_behind_its_laws_answer_is_not_answered_again(tmp_pa
     the states arriving during the sleep are answered by the alarm's stand-in with the law's
     command held (not hover, not a fallback); no budget overrun or deadline miss is counted (the
     answer was on time), and the record shows the law's answers 0.01 off their steps."""
-    (tmp_path / "slow_law.py").write_text(SLOW_STEP_WITH_A_LAW)
     sim_link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, SITL_COMPONENT_ID)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path)])}
     autopilot = subprocess.Popen(
-        [sys.executable, "-m", "autopilot", "--controller", "slow_law:make", "--scenario", "hover"]
+        [
+            sys.executable,
+            "-m",
+            "autopilot",
+            "--controller",
+            "tests.slow_controllers:make_slow_with_law",
+            "--scenario",
+            "hover",
+        ]
         + ["--clock", "realtime", "--sim-port", str(sim_link.address[1]), "--no-gcs", "--no-telemetry"]
         + ["--record", str(tmp_path / "a.npz")],
         cwd=tmp_path,
