@@ -891,6 +891,8 @@ class SitlService:
                     break
                 ready = self._wait(deadline - now)
             self._flush_telemetry()
+            if answered < self.count:  # no answer to collect after (an autopilot gone): collect now
+                collector.after_answer()
             for v in vehicles:
                 if math.isnan(latency[v.index]):
                     v.counters.deadline_misses += 1
