@@ -223,9 +223,9 @@ class AutopilotService:
         self._feedback = not options.lockstep and config.autopilot.feedback_law
         """Real time: answer control instants from the controller's prepared feedback law."""
         self._grace_s = 0.0 if options.lockstep else config.autopilot.answer_grace_s
+        """Real time: how long a control answer's receiver gets before the work after it."""
         self.collector: CollectorPace | None = None
         """Real time, set by the process: Python's collector runs after the answers, not in their path."""
-        """Real time: how long a control answer's receiver gets before the work after it."""
         self._held_message: tuple[FloatArray, bool, Any] | None = None
         """The held command's answer message, and the command array and armed state it was built for."""
         if not options.lockstep:
