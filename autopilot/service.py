@@ -555,6 +555,8 @@ class AutopilotService:
             "deadline_misses": self.counters.deadline_misses,
             "budget_overruns": self.budget.overruns + self.budget.skipped,
             "worst_overrun_s": self.budget.worst_overrun_s,
+            "feedback_answers": self.counters.feedback_answers,
+            "feedback_mismatches": self.counters.feedback_mismatches,
             "telemetry_drops": int(self.telemetry.drops) if self.telemetry is not None else 0,
         }
 

@@ -45,6 +45,10 @@ The other tables:
         samples on the key space that broke the schema (the first 1000 per run are kept;
         logger_runs.malformed counts them all)
 
+A log written under an older telemetry schema is opened for writing with the columns the newer
+schema added (`add_missing_columns`: NULL in its earlier rows), so a ground station of this build
+goes on appending to it.
+
 `read_flight_record` turns a log back into the `FlightRecord` that `quadmpc simulate` produces,
 so `quadmpc.metrics.summary` judges a logged flight exactly as an in-process one.
 """
@@ -293,6 +297,17 @@ def topic_table_sql(topic: Topic) -> list[str]:
     return statements
 
 
+def add_missing_columns(conn: sqlite3.Connection, topic: Topic) -> int:
+    """Columns a newer telemetry schema added to the topic, added to a log written before it
+    (NULL in its earlier rows, which is what a reader sees for a value not sent); how many. A
+    schema only ever adds payload fields (a removed or retyped one is a new log format)."""
+    have = {row[1] for row in conn.execute(f"PRAGMA table_info({topic.table})")}
+    missing = [(name, kind) for name, kind in topic.columns() if name not in have]
+    for name, kind in missing:
+        conn.execute(f"ALTER TABLE {topic.table} ADD COLUMN {name} {kind}")
+    return len(missing)
+
+
 def insert_sql(topic: Topic) -> str:
     names = [n for n, _ in ENVELOPE_COLUMNS] + [n for n, _ in topic.columns()]
     return f"INSERT INTO {topic.table} ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
@@ -332,6 +347,7 @@ def open_log(path: str | Path) -> sqlite3.Connection:
         for topic in TOPIC_LIST:
             for statement in topic_table_sql(topic):
                 conn.execute(statement)
+        added = sum(add_missing_columns(conn, topic) for topic in TOPIC_LIST)
         conn.executemany(
             "INSERT OR IGNORE INTO meta (key, value) VALUES (?, ?)",
             [
@@ -340,6 +356,8 @@ def open_log(path: str | Path) -> sqlite3.Connection:
                 ("created_unix_s", repr(time.time())),
             ],
         )
+        if added:  # the tables now follow this schema (the earlier rows hold NULL in the new columns)
+            conn.execute("UPDATE meta SET value = ? WHERE key = 'telemetry_schema_version'", (str(SCHEMA_VERSION),))
         conn.execute("COMMIT")
     except (sqlite3.Error, OSError) as exc:
         if conn is not None:

@@ -104,8 +104,8 @@ def flight_report(log: str, vehicle: int | None = None, config: Any = None) -> d
             (vehicle_id, publisher),
         ).fetchone()[0]
         budget = conn.execute(
-            "SELECT budget_overruns, worst_overrun_s FROM autopilot_status WHERE vehicle = ? AND publisher = ?"
-            " ORDER BY id DESC LIMIT 1",
+            "SELECT budget_overruns, worst_overrun_s, feedback_answers, feedback_mismatches FROM autopilot_status"
+            " WHERE vehicle = ? AND publisher = ? ORDER BY id DESC LIMIT 1",
             (vehicle_id, publisher),
         ).fetchone()
     except sqlite3.DatabaseError as exc:
@@ -117,6 +117,9 @@ def flight_report(log: str, vehicle: int | None = None, config: Any = None) -> d
     out["deadline_misses"] = int(missed)
     out["budget_overruns"] = int(budget[0] or 0) if budget else 0
     out["worst_overrun_ms"] = float(budget[1] or 0.0) * 1e3 if budget else 0.0
+    # NULL in a log from before the status carried them: none counted then.
+    out["feedback_answers"] = int(budget[2] or 0) if budget else 0
+    out["feedback_mismatches"] = int(budget[3] or 0) if budget else 0
     by_law: dict[str, int] = {}
     for s in record.status:
         if s != "optimal":
@@ -272,6 +275,8 @@ def print_report(report: dict[str, Any], stream=sys.stdout) -> None:
         f"  deadline misses {report['deadline_misses']} (answers later than Ts); over budget"
         f" {report['budget_overruns']} (answered on time with a fallback; worst overrun"
         f" {report['worst_overrun_ms']:.1f} ms); fallbacks by law {report['fallbacks_by_law'] or 'none'}",
+        f"  feedback law: {report['feedback_answers']} of {report['steps']} control instants answered before"
+        f" their step, {report['feedback_mismatches']} off their step's command by more than 1e-6",
         f"  violations: tilt over {cv['tilt_max_rad']} rad on {cv['tilt_steps']} steps (max by "
         f"{cv['max_tilt_violation_rad']:.4f} rad), rotors out of {cv['rotor_bounds']} on {cv['rotor_steps']} steps, "
         f"input boxes {cv['input_box_steps']}",

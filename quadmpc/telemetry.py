@@ -51,7 +51,7 @@ if TYPE_CHECKING:  # zenoh is imported where a session is opened, so the schema 
 
     from quadmpc.config import ZenohSettings
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 KEY_PREFIX = "quadmpc"
 ENCODING = "application/x-quadmpc-telemetry"
 LIVELINESS_TOPIC = "alive"
@@ -348,6 +348,18 @@ TOPIC_LIST: tuple[Topic, ...] = (
                 " still running, answered on time with the plan shifted or hover thrust",
             ),
             _f("worst_overrun_s", "s", "real time: the longest a late solve ran past its budget"),
+            _i(
+                "feedback_answers",
+                "",
+                "real time: control instants answered by the controller's prepared feedback law, before"
+                " their step ran (the step then checks the answer)",
+            ),
+            _i(
+                "feedback_mismatches",
+                "",
+                "of those, answers further than 1e-6 from their step's command (the law is exact where it"
+                " answers: more than 0 is a defect)",
+            ),
             _i("telemetry_drops", "", "telemetry samples this service could not publish"),
         ),
     ),

@@ -171,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                             "deadline_misses": 0,
                             "budget_overruns": 0,
                             "worst_overrun_s": 0.0,
+                            "feedback_answers": k,  # every instant but the first (as a real flight's law)
+                            "feedback_mismatches": k // 7,  # made up, so the report's count is seen to be read
                             "telemetry_drops": autopilot.drops,
                         },
                     )

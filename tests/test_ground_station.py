@@ -31,7 +31,7 @@ from ground_station.flight_log import (
     telemetry_health,
 )
 from quadmpc.metrics import summary
-from quadmpc.telemetry import TOPIC_LIST, TOPICS
+from quadmpc.telemetry import SCHEMA_VERSION, TOPIC_LIST, TOPICS
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -222,12 +222,51 @@ def test_whole_flight_logged_without_loss_and_report_matches_the_flight(tmp_path
         "soft": sum(s == "soft" for s in want.status),
         "lqr": sum(s == "lqr" for s in want.status),
     }
+    # The status' last counts, as the source published them at its last step.
+    assert got["feedback_answers"] == steps - 1 and got["feedback_mismatches"] == (steps - 1) // 7
     assert [e["event"] for e in got["telemetry"]["service_events"]].count("up") == 2
     assert [e["event"] for e in got["telemetry"]["service_events"]].count("down") == 2
     text = subprocess.run(
         [sys.executable, "-m", "quadmpc", "report", str(log)], env=ENV, capture_output=True, text=True, check=True
     ).stdout
     assert "telemetry: 0 gaps" in text and "RMS error" in text
+    assert f"feedback law: {steps - 1} of {steps} control instants answered before their step, 8 off" in text
+
+
+@pytest.mark.slow
+def test_a_log_of_the_previous_schema_is_appended_to_with_the_new_columns(tmp_path):
+    """A log written before the status carried the feedback law's counts (telemetry schema 4): a
+    ground station of this build adds the two columns and goes on appending; the old rows read
+    NULL there, and the report reads the new flight's counts."""
+    log = tmp_path / "old.db"
+    open_log(log).close()
+    conn = sqlite3.connect(log)
+    conn.execute("ALTER TABLE autopilot_status DROP COLUMN feedback_answers")
+    conn.execute("ALTER TABLE autopilot_status DROP COLUMN feedback_mismatches")
+    conn.execute(
+        "INSERT INTO autopilot_status (run, vehicle, publisher, seq, sent_unix_s, received_unix_s, mode)"
+        " VALUES (0, 1, 'schema4', 0, 1.0, 1.0, 'hold')"
+    )
+    conn.execute("UPDATE meta SET value = '4' WHERE key = 'telemetry_schema_version'")
+    conn.commit()
+    conn.close()
+
+    steps = 20
+    again, _, gs = flight(tmp_path, "old", ["--steps", str(steps)])
+    assert again == log and gs["received"] == gs["written"] and gs["malformed"] == 0
+    conn = sqlite3.connect(log)
+    old = conn.execute("SELECT feedback_answers, feedback_mismatches FROM autopilot_status WHERE publisher = 'schema4'")
+    assert old.fetchall() == [(None, None)]
+    (last,) = conn.execute("SELECT MAX(feedback_answers) FROM autopilot_status WHERE publisher != 'schema4'").fetchone()
+    (version,) = conn.execute("SELECT value FROM meta WHERE key = 'telemetry_schema_version'").fetchone()
+    conn.close()
+    assert last == steps - 1 and version == str(SCHEMA_VERSION)
+    report = subprocess.run(
+        [sys.executable, "-m", "quadmpc", "report", str(log), "--json"], env=ENV, capture_output=True, text=True
+    )
+    assert report.returncode == 0, report.stderr
+    got = json.loads(report.stdout.strip().splitlines()[-1])
+    assert got["feedback_answers"] == steps - 1 and got["feedback_mismatches"] == (steps - 1) // 7
 
 
 @pytest.mark.slow

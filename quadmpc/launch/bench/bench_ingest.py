@@ -254,6 +254,8 @@ def _control_step_payloads(step: Any, state: np.ndarray, t_us: int) -> list[tupl
                 "deadline_misses": 0,
                 "budget_overruns": 0,
                 "worst_overrun_s": 0.0,
+                "feedback_answers": 0,
+                "feedback_mismatches": 0,
                 "telemetry_drops": 0,
             },
         ),
