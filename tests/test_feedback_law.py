@@ -23,6 +23,7 @@ import pytest
 
 from autopilot.control.linear_mpc import LinearFeedbackLaw, make_lmpc, make_offset_free
 from autopilot.control.protocol import ControlStep, FeedbackLaw
+from autopilot.control.subsystem_mpc import SubsystemMpc
 from autopilot.flight.core import Autopilot
 from quadmpc.config import Config, config_from_dict
 from quadmpc.integration import rk4_steps
@@ -81,9 +82,11 @@ def test_the_law_is_the_step_where_it_answers(solver, monkeypatch):
     taken, with DAQP and with the hand-written active-set method."""
     config = config_from_dict({"mpc": {"qp_solver": solver}})
     rng = np.random.default_rng(7)
-    resolved = []
+    resolved, solved_qps = [], []
     solve = LinearFeedbackLaw.solved_command
     monkeypatch.setattr(LinearFeedbackLaw, "solved_command", lambda law, x: resolved.append(1) or solve(law, x))
+    quick = SubsystemMpc.quick_input
+    monkeypatch.setattr(SubsystemMpc, "quick_input", lambda mpc, *a: solved_qps.append(1) or quick(mpc, *a))
 
     def measured(x, k):
         y = x.astype(np.float32).astype(float)
@@ -96,6 +99,9 @@ def test_the_law_is_the_step_where_it_answers(solver, monkeypatch):
     assert errors.max() < 1e-7
     assert np.median(errors) < 1e-12
     assert 10 <= len(resolved) <= len(pairs) - 10, (len(resolved), len(pairs))  # both ways taken
+    # Where some QP's active set changed, only the QPs that need it are solved: the subsystems whose
+    # margins still hold answer by their own affine laws (exact there too, as the bound above says).
+    assert len(resolved) <= len(solved_qps) < 2 * len(resolved), (len(solved_qps), len(resolved))
 
 
 def test_the_law_refuses_what_it_cannot_answer_exactly():

@@ -41,7 +41,7 @@ from autopilot.control.estimator import (
     full_state_values,
     subsystem_estimator,
 )
-from autopilot.control.protocol import ControlStep, FeedbackLaw, StepStatus, settled
+from autopilot.control.protocol import MARGIN_TOLERANCE, ControlStep, FeedbackLaw, StepStatus, settled
 from autopilot.control.subsystem_mpc import (
     SolverSettings,
     SubsystemMpc,
@@ -78,6 +78,12 @@ class QuickSubsystem:
     warm: WorkingSet
     sense: SenseFlags
     """`warm` as DAQP's sense flags, set up once."""
+    margins: slice | None = None
+    """Where this QP's optimality margins sit in the stacked values (None: the prediction is on the
+    border of its affine region, so the QP is always solved)."""
+    affine_input: int | None = None
+    """Where the subsystem's input as an affine law of the state sits: its answer where its own
+    margins hold (the subsystems are separate QPs: one's active set changing leaves the others')."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +104,9 @@ class LinearFeedbackLaw(FeedbackLaw):
         values += self.qp_offsets
         inputs = [0.0] * len(self.quick)
         for k, q in enumerate(self.quick):
+            if q.margins is not None and q.affine_input is not None and values[q.margins].min() >= -MARGIN_TOLERANCE:
+                inputs[k] = float(values[q.affine_input])  # this QP's active set still holds
+                continue
             v = q.mpc.quick_input(values[q.lower], values[q.upper], float(values[q.free]), q.warm, q.sense)
             if v is None:
                 return None
@@ -375,7 +384,8 @@ class LinearMpcController:
             affine = {name: mpc.last_affine for name, mpc in self.mpcs.items()}
             if base.status != "optimal" or any(m is None for m in [*at_base.values(), *affine.values()]):
                 return None
-            on_border = False
+            border: set[str] = set()
+            """The subsystems whose probe left the affine region: the prediction is on its border."""
             gain_v = np.zeros((len(SUBSYSTEMS), N_STATES))
             margin_gain = {name: np.zeros((len(m[1]), N_STATES)) for name, m in at_base.items() if m is not None}
             affine_gain = {
@@ -402,7 +412,7 @@ class LinearMpcController:
                     for j in range(3):
                         affine_gain[name][j][..., i] = _slope(probed[j], there[j])
                     if now[0] != then[0] or now[1].shape != then[1].shape:
-                        on_border = True  # a probe left the region: the prediction is on its border
+                        border.add(name)  # a probe left the region: the prediction is on its border
                         continue
                     row = SUBSYSTEMS.index(name)
                     gain_v[row, i] = _slope(probe.subsystem_inputs[name], base.subsystem_inputs[name])
@@ -411,14 +421,15 @@ class LinearMpcController:
             for mpc in self.mpcs.values():
                 mpc.margins_wanted = False
             _restore_step_state(parts, saved)
-        if on_border:
-            # The affine law would be exact on one side only: every state gets the QPs re-solved.
+        if border:
+            # The affine law would be exact on one side only: every state goes to the re-solve,
+            # which solves the bordering subsystems' QPs and answers the others by their own laws.
             margin, gain = np.array([-np.inf]), np.zeros((1, N_STATES))
         else:
             margin = np.concatenate([m[1] for m in at_base.values() if m is not None])
             gain = np.vstack(list(margin_gain.values()))
         quick, rows, values, start = [], [], [], 0
-        for name in SUBSYSTEMS:
+        for row, name in enumerate(SUBSYSTEMS):
             there, (lower_gain, upper_gain, free_gain) = affine[name], affine_gain[name]
             warm = at_base[name]
             assert there is not None and warm is not None  # checked above
@@ -428,13 +439,26 @@ class LinearMpcController:
             values += [there[0], there[1]]
             rows.append(free_gain[None, :])
             values.append(np.array([there[2]]))
+            margins, affine_input, end = None, None, start + 2 * m + 1
+            if name not in border:
+                k = len(warm[1])
+                rows += [margin_gain[name], gain_v[row][None, :]]
+                values += [warm[1], np.array([base.subsystem_inputs[name]])]
+                margins, affine_input, end = slice(end, end + k), end + k, end + k + 1
             sense = mpc.warm_sense(warm[0])
             quick.append(
                 QuickSubsystem(
-                    mpc, slice(start, start + m), slice(start + m, start + 2 * m), start + 2 * m, warm[0], sense
+                    mpc,
+                    slice(start, start + m),
+                    slice(start + m, start + 2 * m),
+                    start + 2 * m,
+                    warm[0],
+                    sense,
+                    margins,
+                    affine_input,
                 )
             )
-            start += 2 * m + 1
+            start = end
         qp_rows = np.vstack(rows)
         qp_offsets = np.concatenate(values) - qp_rows @ x0
         vehicle = self.config.vehicle
