@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from autopilot.control.condensed_qp import CondensedQp
+from autopilot.control.condensed_qp import CondensedQp, StageCosts
 from autopilot.control.nmpc import NonlinearMpc, prediction_and_jacobians
 from quadmpc.config import Config, ConfigError, NmpcSettings, build_section
 from quadmpc.launch.closed_loop import run_closed_loop
@@ -154,6 +154,35 @@ def test_a_daqp_failure_is_solved_by_osqp_and_counted() -> None:
     assert twin.qp_fallbacks == 0
     np.testing.assert_allclose(step.rotor_command, expected.rotor_command, atol=5e-3)
     assert step.iterations > 10  # ADMM iterations, not DAQP's handful
+
+
+def small_qp(input_curvature: float):
+    """A two-stage QP with the identity dynamics, the input cost `input_curvature` I and a
+    linear cost of one on every input; box |du| <= 10, no trust region to speak of."""
+    n = 2
+    qp = CondensedQp(horizon=n, n_x=12, n_u=4, trust_states=(I_ALPHA, I_BETA))
+    costs = StageCosts(
+        state_hessian=np.zeros((n + 1, 12, 12)),
+        cross=np.zeros((n, 4, 12)),
+        input_hessian=np.tile(input_curvature * np.eye(4), (n, 1, 1)),
+        state_linear=np.zeros((n + 1, 12)),
+        input_linear=np.ones((n, 4)),
+    )
+    a, b, gaps = np.tile(np.eye(12), (n, 1, 1)), np.zeros((n, 12, 4)), np.zeros((n, 12))
+    return qp.solve(a, b, gaps, np.zeros(12), costs, np.full((n, 4), -10.0), np.full((n, 4), 10.0), 1e3)
+
+
+def test_the_least_distance_transform_answers_the_qp_and_refuses_a_hessian_not_positive_definite() -> None:
+    # min 1/2 r du^2 + du over |du| <= 10: du = -1/r inside the box, the bound at r = 0.05.
+    inside, bound = small_qp(2.0), small_qp(0.05)
+    assert inside.status == bound.status == "solved"
+    np.testing.assert_allclose(inside.du, -0.5, atol=1e-12)
+    np.testing.assert_allclose(bound.du, -10.0, atol=1e-12)
+    # The box's multipliers, in the sparse QP's sign: the lower bound pushes up by 1 - 0.05 * 10.
+    np.testing.assert_allclose(bound.y[-8 - 4:-4], -0.5, atol=1e-12)
+    assert np.all(inside.y == 0.0)
+    refused = small_qp(-1.0)  # concave: DAQP's method needs H = R'R
+    assert refused.status == "failed" and "not positive definite" in refused.detail
 
 
 def test_qp_solver_is_validated_by_name() -> None:
