@@ -172,7 +172,7 @@ def small_qp(input_curvature: float):
     return qp.solve(a, b, gaps, np.zeros(12), costs, np.full((n, 4), -10.0), np.full((n, 4), 10.0), 1e3)
 
 
-def test_the_least_distance_transform_answers_the_qp_and_refuses_a_hessian_not_positive_definite() -> None:
+def test_a_small_qp_is_answered_exactly_and_a_hessian_not_positive_definite_refused() -> None:
     # min 1/2 r du^2 + du over |du| <= 10: du = -1/r inside the box, the bound at r = 0.05.
     inside, bound = small_qp(2.0), small_qp(0.05)
     assert inside.status == bound.status == "solved"

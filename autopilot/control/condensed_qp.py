@@ -35,7 +35,6 @@ from typing import Final, Literal
 import daqp
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 
 FloatArray = NDArray[np.float64]
 
@@ -81,8 +80,6 @@ class CondensedSolution:
     detail: str = ""
 
 
-_NOT_POSITIVE_DEFINITE: Final = -5
-"""DAQP's exit flag for a Hessian that is not positive definite (here: its Cholesky failed)."""
 _EXITFLAGS: Final = {
     -1: "infeasible",
     -2: "cycling",
@@ -231,33 +228,16 @@ class CondensedQp:
     ) -> tuple[FloatArray, FloatArray, int, int]:
         """(x, multipliers, DAQP's exit flag, iterations).
 
-        DAQP's method solves a QP as the least-distance problem of v = R x + R^-T f (H = R'R):
-        min 1/2 |v|^2 with each bound a row of [I; A] R^-1. Its own transform, in plain C loops,
-        took most of a solve here (1.4 of 1.5 ms at 160 variables and 80 rows, 1 to 7 iterations),
-        so LAPACK's Cholesky and triangular inverse make it (about half that) and DAQP is handed the
-        least-distance problem itself (no H, no f): the same constraints in the same order, so its
-        iterations, sense flags and multipliers are those of the QP (answers equal to DAQP's own
-        transform to 1e-11 measured). One-shot (`daqp.solve`): the Hessian changes every iteration,
-        and a workspace's `update` with a new H and A measured 20x slower than setting up afresh."""
-        factor, info = lapack.dpotrf(hessian, lower=0, clean=1)
-        if info == 0:
-            inverse, info = lapack.dtrtri(factor, lower=0)
-        if info != 0 or not np.all(np.isfinite(factor)):
-            return np.zeros(self.n_var), np.zeros(len(upper)), _NOT_POSITIVE_DEFINITE, 0
-        unconstrained = -(inverse @ (inverse.T @ f))  # -H^-1 f, where v = 0
-        offsets = np.concatenate([unconstrained, rows @ unconstrained])
-        v, _, exitflag, out = daqp.solve(
-            None,
-            None,
-            np.vstack([inverse, rows @ inverse]),
-            upper - offsets,
-            lower - offsets,
-            sense,
-            primal_tol=self.primal_tolerance,
-            iter_limit=self.max_iter,
+        Through DAQP's one-shot `solve`: the Hessian changes every iteration, and a workspace's
+        `update` with a new H and A measured 20x slower here (6.7 ms against 0.33 ms at 160
+        variables and 80 rows) than setting up afresh. Its own transform to the least-distance
+        problem stays too: made by LAPACK instead (Cholesky, triangular inverse, DAQP handed the
+        LDP), the QPs of a flight took 0.62-0.70 ms against DAQP's 0.39-0.40 (path, step; faster
+        only on the recovery's, 0.83 against 1.44)."""
+        x, _, exitflag, info = daqp.solve(
+            hessian, f, rows, upper, lower, sense, primal_tol=self.primal_tolerance, iter_limit=self.max_iter
         )
-        x = inverse @ np.asarray(v, dtype=float) + unconstrained
-        return x, np.asarray(out["lam"], dtype=float), int(exitflag), int(out["iterations"])
+        return np.asarray(x, dtype=float), np.asarray(info["lam"], dtype=float), int(exitflag), int(info["iterations"])
 
     def _multipliers(
         self, a: FloatArray, costs: StageCosts, dx: FloatArray, du: FloatArray, lam_qp: FloatArray
