@@ -179,7 +179,7 @@ def test_a_small_qp_is_answered_exactly_and_a_hessian_not_positive_definite_refu
     np.testing.assert_allclose(inside.du, -0.5, atol=1e-12)
     np.testing.assert_allclose(bound.du, -10.0, atol=1e-12)
     # The box's multipliers, in the sparse QP's sign: the lower bound pushes up by 1 - 0.05 * 10.
-    np.testing.assert_allclose(bound.y[-8 - 4:-4], -0.5, atol=1e-12)
+    np.testing.assert_allclose(bound.y[-8 - 4 : -4], -0.5, atol=1e-12)
     assert np.all(inside.y == 0.0)
     refused = small_qp(-1.0)  # concave: DAQP's method needs H = R'R
     assert refused.status == "failed" and "not positive definite" in refused.detail
