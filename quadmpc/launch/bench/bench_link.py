@@ -10,6 +10,7 @@ Peers measured in the same run:
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -92,6 +93,88 @@ def bare_driver(count: int) -> None:
         peer.kill()
         peer.wait()
         link.close()
+
+
+def bare_realtime_driver(count: int, period_s: float) -> None:
+    """The bare simulator in real time (run in a subprocess): a HIL_STATE every `period_s` of wall
+    time, as the real-time sitl sends them, each answered by an echo_peer it starts; waits between
+    states as the sitl does (select until the period's end), with the CPU wake-up request the
+    real-time sitl holds by default. Prints each answer's latency (s)."""
+    from quadmpc.config import SitlSettings
+    from quadmpc.mavlink_transport import UdpMavlinkEndpoint, hold_cpu_wakeup_latency, mavlink2, prepare_for_real_time
+
+    wakeup_request, _ = hold_cpu_wakeup_latency(SitlSettings().cpu_wakeup_latency_us)
+
+    link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, 25)
+    peer = subprocess.Popen(
+        [sys.executable, "-c", f"from quadmpc.launch.bench.bench_link import echo_peer; echo_peer({link.address[1]})"],
+        env=_env(),
+        cwd=ROOT,
+    )
+    try:
+        address = None
+        while address is None:
+            link.wait_readable(5.0)
+            for datagram_sender in _raw(link):
+                address = datagram_sender
+        state = mavlink2.MAVLink_hil_state_message(
+            0, 0, 0, 0, 0, 0, 0, 465191000, 65668000, 400000, 0, 0, 0, 0, 0, -1000
+        )
+        prepare_for_real_time()
+        latencies = []
+        tick = time.monotonic()
+        for k in range(count):
+            state.time_usec = (k + 1) * round(period_s * 1e6)
+            frame = link.pack(state)
+            sent = time.monotonic()
+            link.send_frame(frame, address)
+            latency = float("nan")
+            deadline = tick + period_s
+            while True:
+                now = time.monotonic()
+                if now >= deadline:
+                    break
+                if link.wait_readable(deadline - now) and math.isnan(latency):
+                    if any(m.time_usec == state.time_usec for m, _ in link.receive()):
+                        latency = time.monotonic() - sent
+            latencies.append(latency)
+            tick = deadline
+        print(" ".join(repr(v) for v in latencies), flush=True)
+    finally:
+        peer.kill()
+        peer.wait()
+        link.close()
+        if wakeup_request is not None:
+            wakeup_request.close()
+
+
+def bare_realtime_latency_ms(duration_s: float, period_s: float = 0.02) -> dict[str, float]:
+    """The bare link in real time, in fresh processes: p50, p99 and max of HIL_STATE out -> answer
+    in (ms) over `duration_s` of states every `period_s`: what the machine itself costs an answer
+    that does no work (the floor under the flights' latencies, measured in the same run)."""
+    count = round(duration_s / period_s)
+    driver = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from quadmpc.launch.bench.bench_link import bare_realtime_driver;"
+            f" bare_realtime_driver({count}, {period_s})",
+        ],
+        env=_env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=duration_s * 3 + 60,
+        check=True,
+    )
+    latency_ms = np.array([float(v) for v in driver.stdout.split()]) * 1e3
+    answered = latency_ms[np.isfinite(latency_ms)]
+    return {
+        "p50": float(np.percentile(answered, 50)),
+        "p99": float(np.percentile(answered, 99)),
+        "max": float(np.max(answered)),
+        "unanswered_in_period": int(np.sum(~np.isfinite(latency_ms))),
+    }
 
 
 def bare_link_round_trips(count: int) -> float:
@@ -283,6 +366,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "unaccounted_s": loop_wall - sum(accounted.values()),
     }
     rt_duration = 5.0 if quick else 40.0  # 200 control instants: the p99 is not the second-worst
+    result["bare_realtime_latency_ms"] = bare_realtime_latency_ms(rt_duration)
     for suffix, priority, law, grace in REALTIME_FLIGHTS:
         s_rt, a_rt = fly_parts(rt_duration, "realtime", 1.0, priority, law, grace)
         result.update({f"{k}{suffix}": v for k, v in realtime_latency(s_rt, a_rt).items()})
@@ -312,6 +396,11 @@ def run(quick: bool = False) -> dict[str, Any]:
         "   where the lockstep wall time goes (s): "
         + ", ".join(f"{k} {v:.2f}" for k, v in accounted.items())
         + f", rest {result['unaccounted_s']:.2f}"
+    )
+    bare_rt = result["bare_realtime_latency_ms"]
+    print(
+        f"   bare link in real time, {rt_duration:.0f} s of states every 20 ms answered at once (no physics, no"
+        f" controller): p50 {bare_rt['p50']:.2f} ms, p99 {bare_rt['p99']:.2f} ms, max {bare_rt['max']:.2f} ms"
     )
     for suffix, priority, law, grace in REALTIME_FLIGHTS:
         how = (
