@@ -1,11 +1,12 @@
-"""`quadmpc bench link` tells control instants by the autopilot's own record, not by the grid of Ts."""
+"""`quadmpc bench link` tells control instants by the autopilot's own record, not by the grid of Ts,
+and its bare real-time peer (two real processes on real UDP sockets) answers states on the wall clock."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from quadmpc.launch.bench.bench_link import control_instants, realtime_latency
+from quadmpc.launch.bench.bench_link import bare_realtime_latency_ms, control_instants, realtime_latency
 
 
 def test_control_instants_are_the_autopilots_steps_even_off_the_grid():
@@ -23,3 +24,12 @@ def test_control_instants_are_the_autopilots_steps_even_off_the_grid():
     assert lat["realtime_latency_control_instants_ms"]["p99"] == pytest.approx(1.5)
     # the grid of Ts would have counted the held states at 0, 200 and 400 ms as control instants
     assert lat["realtime_latency_held_command_ms"]["p99"] == pytest.approx(0.2)
+
+
+@pytest.mark.slow
+def test_the_bare_real_time_peer_answers_states_sent_on_the_wall_clock():
+    # 1 s of states every 20 ms, each echoed at once: 50 latencies, measured per state; one that
+    # missed its period (a loaded machine) is counted as such, not as a latency.
+    lat = bare_realtime_latency_ms(1.0, 0.02)
+    assert lat["states"] == 50 and lat["unanswered_in_period"] <= 5
+    assert 0.0 < lat["p50"] <= lat["p99"] <= lat["max"] < 20.0

@@ -174,6 +174,7 @@ def bare_realtime_latency_ms(duration_s: float, period_s: float = 0.02) -> dict[
         "p99": float(np.percentile(answered, 99)),
         "max": float(np.max(answered)),
         "unanswered_in_period": int(np.sum(~np.isfinite(latency_ms))),
+        "states": int(latency_ms.size),
     }
 
 
