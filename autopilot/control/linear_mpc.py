@@ -104,9 +104,11 @@ class LinearFeedbackLaw(FeedbackLaw):
         values += self.qp_offsets
         inputs = [0.0] * len(self.quick)
         for k, q in enumerate(self.quick):
-            if q.margins is not None and q.affine_input is not None and values[q.margins].min() >= -MARGIN_TOLERANCE:
-                inputs[k] = float(values[q.affine_input])  # this QP's active set still holds
-                continue
+            if q.margins is not None and q.affine_input is not None:
+                held = values[q.margins]
+                if held.size == 0 or held.min() >= -MARGIN_TOLERANCE:
+                    inputs[k] = float(values[q.affine_input])  # this QP's active set still holds
+                    continue
             v = q.mpc.quick_input(values[q.lower], values[q.upper], float(values[q.free]), q.warm, q.sense)
             if v is None:
                 return None
