@@ -477,8 +477,8 @@ class NmpcSettings:
     exact_hessian_tilt_rad: float = bounded(0.5, 0.0, math.pi)
     """A cold start from a tilt (from upright, in radians) of this or more begins from the righting
     trajectory and (auto) uses the exact Hessian throughout; one from nearer upright begins from
-    the measured state held at hover thrust and runs Gauss-Newton, which converges there in the
-    same few iterations at a third of the cost. [0, pi]: 0 = every cold start as from upside down."""
+    the hover linearisation flown by its LQR law and runs Gauss-Newton, which converges there in
+    a few iterations at a third of the cost. [0, pi]: 0 = every cold start as from upside down."""
     exact_hessian_step: float = bounded(0.3, 0.0, 10.0)
     """auto: |du|_inf (rotor command units) above which the next iteration uses the exact Hessian.
     [0, 10]: the commands span 1.5."""

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from autopilot.control.condensed_qp import CondensedQp, StageCosts
-from autopilot.control.nmpc import NonlinearMpc, prediction_and_jacobians
+from autopilot.control.nmpc import NonlinearMpc, _Plan, prediction_and_jacobians
 from quadmpc.config import Config, ConfigError, NmpcSettings, build_section
 from quadmpc.launch.closed_loop import run_closed_loop
 from quadmpc.scenarios import make_scenario
@@ -269,3 +269,46 @@ def test_a_cold_start_from_near_upright_runs_gauss_newton() -> None:
     controller = NonlinearMpc(PARAMS, NmpcSettings(exact_hessian_tilt_rad=0.0))
     controller.step(0.0, make_scenario("step").initial_state, make_scenario("step").reference(0.0))
     assert controller._cold_exact
+
+
+@pytest.mark.parametrize(("scenario_name", "held_iterations"), [("step", 4), ("mpc-path", 2), ("regulation", 3)])
+def test_the_near_upright_cold_start_flies_the_hover_lqr_law_and_converges_sooner(scenario_name, held_iterations):
+    """The near-upright cold guess is the hover linearisation flown by its LQR law: a trajectory
+    that heads for the target, where the measured state held at hover thrust (the authors' guess)
+    does not. Gauss-Newton converges from it in one iteration fewer, to the same first command
+    (the peer: the held guess, converged by the same iterations to the same tolerance)."""
+    scenario = make_scenario(scenario_name)
+    x0, reference = scenario.initial_state, scenario.reference(0.0)
+
+    def first_step(guess=None):
+        controller = NonlinearMpc(PARAMS, NmpcSettings())
+        if guess is not None:
+            controller._near_upright_guess = guess.__get__(controller)  # type: ignore[method-assign]
+        iterations: list[float] = []
+        original = controller._sqp_iteration
+
+        def counted(*args, original=original):
+            outcome = original(*args)
+            iterations.append(outcome[1])
+            return outcome
+
+        controller._sqp_iteration = counted  # type: ignore[method-assign]
+        return controller, controller.step(0.0, x0, reference), iterations
+
+    def held(self, measured, target):
+        n = self.settings.horizon
+        return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
+
+    controller, ours, our_steps = first_step()
+    _, peer, peer_steps = first_step(held)
+    assert ours.status == peer.status == "optimal"
+    assert len(peer_steps) == held_iterations and len(our_steps) == held_iterations - 1, (our_steps, peer_steps)
+    np.testing.assert_allclose(ours.rotor_command, peer.rotor_command, atol=2e-3)
+    # The guess itself: it starts at the measured state and heads for the target.
+    target = controller._reference_state(reference, x0)
+    guess = controller._near_upright_guess(x0, target)
+    assert np.array_equal(guess.x[0], x0)
+    position = [I_X, I_X + 1, I_Z]
+    assert np.linalg.norm(guess.x[-1, position] - target[position]) < 0.5 * max(
+        np.linalg.norm(x0[position] - target[position]), 1e-9
+    ) or np.allclose(x0[position], target[position])

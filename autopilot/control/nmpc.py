@@ -32,7 +32,8 @@ started there, stays there too). A cold start from a large tilt therefore begins
 guess flown by a simple righting law (the nodes see a turning vehicle) and runs on the exact
 Hessian, a few iterations a control step (cold_start_step_iterations: its 10-15 iterations would
 not fit one step's budget), each step flying its iterate, until converged; one from near upright
-begins from the measured state held at hover thrust and converges on Gauss-Newton in its first step.
+begins from the hover linearisation flown by its LQR law (the gain computed at start) and converges
+on Gauss-Newton in its first step.
 
 Optionally (offset_free) a common rotor bias is estimated with the z subsystem's Kalman filter of
 autopilot.control.estimator, and the model applies u + d.
@@ -58,6 +59,7 @@ from typing import Final
 
 import numpy as np
 import osqp
+import scipy.linalg
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
@@ -424,6 +426,7 @@ class NonlinearMpc:
         self.sample_time_s = float(sample_time_s)
         self.u_trim = hover_trim(self.params)
         self.qp = MultipleShootingQp(self.params, self.settings, self.u_trim)
+        self._hover_law = self._hover_lqr()
         self._osqp = osqp.OSQP()
         zero_a = self.qp.constraint_values(
             np.zeros((self.settings.horizon, NX, NX)), np.zeros((self.settings.horizon, NX, NU))
@@ -624,13 +627,44 @@ class NonlinearMpc:
             x[k + 1] = prediction(self.params, x[k : k + 1], u[k : k + 1], ts, self.settings.rk4_substeps)[0]
         return _Plan(x=x, u=u, y=None)
 
-    def _held_guess(self, measured: FloatArray) -> _Plan:
-        """The first guess of a cold start from near upright: the measured state held at hover
-        thrust (the authors' guess). Gauss-Newton converges from it as from the righting
-        trajectory, in the same iterations, and it costs nothing to build (the righting
-        trajectory's 40 sequential RK4 steps take 4-5 ms)."""
+    def _hover_lqr(self) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """The prediction model linearised at hover (A, B over Ts) and the LQR gain of this NMPC's
+        own stage cost on it, computed once at start for the near-upright cold guess. None when
+        the Riccati equation has no stabilising solution (that guess is then the held state)."""
+        hover = np.zeros((1, NX))
+        _, a_all, b_all = prediction_and_jacobians(
+            self.params, hover, self.u_trim[None, :], self.sample_time_s, self.settings.rk4_substeps
+        )
+        a, b = a_all[0], b_all[0]
+        # The input cost as the default penalty's, r |u - u_s|^2, whichever penalty flies: the
+        # authors' r (sum u)^2 leaves the moments free, and its LQR law's gains on them explode.
+        q, r = np.diag(self.qp.state_weight[1]), (2.0 * self.settings.r + self.settings.regularisation) * np.eye(NU)
+        try:
+            riccati = scipy.linalg.solve_discrete_are(a, b, q, r)
+            gain = np.linalg.solve(r + b.T @ riccati @ b, b.T @ riccati @ a)
+        except (np.linalg.LinAlgError, ValueError):
+            return None
+        return (a, b, gain) if np.all(np.isfinite(gain)) else None
+
+    def _near_upright_guess(self, measured: FloatArray, target: FloatArray) -> _Plan:
+        """The first guess of a cold start from near upright: the hover linearisation flown from
+        the measured state to the target by its LQR law (`_hover_lqr`), the thrust kept in its
+        bounds. Gauss-Newton converges from it one iteration sooner than from the measured state
+        held at hover thrust (the authors' guess; measured: 3 iterations against 4 on the step, 1
+        against 2 at the path's start, 2 against 3 on regulation, the same first command), and
+        it costs 40 small products where the righting trajectory's RK4 steps take 4-5 ms."""
         n = self.settings.horizon
-        return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
+        if self._hover_law is None:
+            return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
+        a, b, gain = self._hover_law
+        lo, hi = self._applied_bounds()
+        x = np.empty((n + 1, NX))
+        u = np.empty((n, NU))
+        x[0] = measured
+        for k in range(n):
+            u[k] = np.clip(self.u_trim - gain @ (x[k] - target), lo, hi)
+            x[k + 1] = target + a @ (x[k] - target) + b @ (u[k] - self.u_trim)
+        return _Plan(x=x, u=u, y=None)
 
     @staticmethod
     def _righting_goal(measured: FloatArray, target: FloatArray) -> FloatArray:
@@ -891,7 +925,9 @@ class NonlinearMpc:
             self.cold_start_steps = 0
             tilt = math.acos(max(-1.0, min(1.0, math.cos(measured[I_ALPHA]) * math.cos(measured[I_BETA]))))
             self._cold_exact = tilt >= s.exact_hessian_tilt_rad
-            plan = self._cold_guess(measured, target) if self._cold_exact else self._held_guess(measured)
+            plan = (
+                self._cold_guess(measured, target) if self._cold_exact else self._near_upright_guess(measured, target)
+            )
         else:
             assert self._plan is not None and self._last_t is not None
             periods = int(round((t_s - self._last_t) / self.sample_time_s))
