@@ -275,8 +275,8 @@ def print_report(report: dict[str, Any], stream=sys.stdout) -> None:
         f"  deadline misses {report['deadline_misses']} (answers later than Ts); over budget"
         f" {report['budget_overruns']} (answered on time with a fallback; worst overrun"
         f" {report['worst_overrun_ms']:.1f} ms); fallbacks by law {report['fallbacks_by_law'] or 'none'}",
-        f"  feedback law: {report['feedback_answers']} of {report['steps']} control instants answered before"
-        f" their step, {report['feedback_mismatches']} off their step's command by more than 1e-6",
+        f"  feedback law (real time only): {report['feedback_answers']} of {report['steps']} control instants"
+        f" answered before their step, {report['feedback_mismatches']} off their step's command by more than 1e-6",
         f"  violations: tilt over {cv['tilt_max_rad']} rad on {cv['tilt_steps']} steps (max by "
         f"{cv['max_tilt_violation_rad']:.4f} rad), rotors out of {cv['rotor_bounds']} on {cv['rotor_steps']} steps, "
         f"input boxes {cv['input_box_steps']}",

@@ -230,7 +230,8 @@ def test_whole_flight_logged_without_loss_and_report_matches_the_flight(tmp_path
         [sys.executable, "-m", "quadmpc", "report", str(log)], env=ENV, capture_output=True, text=True, check=True
     ).stdout
     assert "telemetry: 0 gaps" in text and "RMS error" in text
-    assert f"feedback law: {steps - 1} of {steps} control instants answered before their step, 8 off" in text
+    law = f"feedback law (real time only): {steps - 1} of {steps} control instants answered before their step, 8 off"
+    assert law in text
 
 
 @pytest.mark.slow
