@@ -19,6 +19,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -56,9 +57,11 @@ def echo_peer(port: int) -> None:
                 link.send_to(actuator_controls_message(message.time_usec, command, True, True), sender)
 
 
-def bare_driver(count: int) -> None:
-    """The bare simulator (run in a subprocess, as the sitl is): `count` lockstep round trips with
-    an echo_peer it starts; prints the wall seconds they took."""
+@contextmanager
+def _bare_link() -> Iterator[tuple[UdpMavlinkEndpoint, Address, Any]]:
+    """The bare simulator's side (in a subprocess, as the sitl is): its link, the address of the
+    echo_peer it starts (learnt from the peer's hello), and the HIL_STATE it sends; the process set
+    up as the sitl's is before its loop. The peer is killed on leaving."""
     from quadmpc.mavlink_transport import UdpMavlinkEndpoint, mavlink2, prepare_for_real_time
 
     link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, 25)
@@ -76,7 +79,18 @@ def bare_driver(count: int) -> None:
         state = mavlink2.MAVLink_hil_state_message(
             0, 0, 0, 0, 0, 0, 0, 465191000, 65668000, 400000, 0, 0, 0, 0, 0, -1000
         )
-        prepare_for_real_time()  # as the sitl's process does before its loop
+        prepare_for_real_time()
+        yield link, address, state
+    finally:
+        peer.kill()
+        peer.wait()
+        link.close()
+
+
+def bare_driver(count: int) -> None:
+    """The bare simulator: `count` lockstep round trips with an echo_peer; prints the wall
+    seconds they took."""
+    with _bare_link() as (link, address, state):
         started = time.perf_counter()
         for k in range(count):
             state.time_usec = k * 20_000
@@ -89,61 +103,37 @@ def bare_driver(count: int) -> None:
                     for m, _ in link.receive()
                 )
         print(time.perf_counter() - started, flush=True)
-    finally:
-        peer.kill()
-        peer.wait()
-        link.close()
 
 
 def bare_realtime_driver(count: int, period_s: float) -> None:
-    """The bare simulator in real time (run in a subprocess): a HIL_STATE every `period_s` of wall
-    time, as the real-time sitl sends them, each answered by an echo_peer it starts; waits between
-    states as the sitl does (select until the period's end), with the CPU wake-up request the
-    real-time sitl holds by default. Prints each answer's latency (s)."""
+    """The bare simulator in real time: a HIL_STATE every `period_s` of wall time, as the
+    real-time sitl sends them, each answered by an echo_peer; waits between states as the sitl
+    does (select until the period's end), with the CPU wake-up request the real-time sitl holds
+    by default. Prints each answer's latency (s; nan: none within its period)."""
     from quadmpc.config import SitlSettings
-    from quadmpc.mavlink_transport import UdpMavlinkEndpoint, hold_cpu_wakeup_latency, mavlink2, prepare_for_real_time
+    from quadmpc.mavlink_transport import hold_cpu_wakeup_latency
 
     wakeup_request, _ = hold_cpu_wakeup_latency(SitlSettings().cpu_wakeup_latency_us)
-
-    link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, 25)
-    peer = subprocess.Popen(
-        [sys.executable, "-c", f"from quadmpc.launch.bench.bench_link import echo_peer; echo_peer({link.address[1]})"],
-        env=_env(),
-        cwd=ROOT,
-    )
     try:
-        address = None
-        while address is None:
-            link.wait_readable(5.0)
-            for datagram_sender in _raw(link):
-                address = datagram_sender
-        state = mavlink2.MAVLink_hil_state_message(
-            0, 0, 0, 0, 0, 0, 0, 465191000, 65668000, 400000, 0, 0, 0, 0, 0, -1000
-        )
-        prepare_for_real_time()
-        latencies = []
-        tick = time.monotonic()
-        for k in range(count):
-            state.time_usec = (k + 1) * round(period_s * 1e6)
-            frame = link.pack(state)
-            sent = time.monotonic()
-            link.send_frame(frame, address)
-            latency = float("nan")
-            deadline = tick + period_s
-            while True:
-                now = time.monotonic()
-                if now >= deadline:
-                    break
-                if link.wait_readable(deadline - now) and math.isnan(latency):
-                    if any(m.time_usec == state.time_usec for m, _ in link.receive()):
-                        latency = time.monotonic() - sent
-            latencies.append(latency)
-            tick = deadline
-        print(" ".join(repr(v) for v in latencies), flush=True)
+        with _bare_link() as (link, address, state):
+            latencies = []
+            tick = time.monotonic()
+            for k in range(count):
+                state.time_usec = (k + 1) * round(period_s * 1e6)
+                frame = link.pack(state)
+                sent = time.monotonic()
+                link.send_frame(frame, address)
+                latency = math.nan
+                deadline = tick + period_s
+                while (now := time.monotonic()) < deadline:
+                    if link.wait_readable(deadline - now):
+                        # Read whatever came (so a stray datagram never makes the wait spin).
+                        if any(m.time_usec == state.time_usec for m, _ in link.receive()) and math.isnan(latency):
+                            latency = time.monotonic() - sent
+                latencies.append(latency)
+                tick = deadline
+            print(" ".join(repr(v) for v in latencies), flush=True)
     finally:
-        peer.kill()
-        peer.wait()
-        link.close()
         if wakeup_request is not None:
             wakeup_request.close()
 
