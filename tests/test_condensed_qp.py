@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from autopilot.control.condensed_qp import CondensedQp, StageCosts
-from autopilot.control.nmpc import NonlinearMpc, _Plan, prediction_and_jacobians
+from autopilot.control.nmpc import NonlinearMpc, prediction_and_jacobians
 from quadmpc.config import Config, ConfigError, NmpcSettings, build_section
 from quadmpc.launch.closed_loop import run_closed_loop
 from quadmpc.scenarios import make_scenario
@@ -280,10 +280,10 @@ def test_the_near_upright_cold_start_flies_the_hover_lqr_law_and_converges_soone
     scenario = make_scenario(scenario_name)
     x0, reference = scenario.initial_state, scenario.reference(0.0)
 
-    def first_step(guess=None):
+    def first_step(held=False):
         controller = NonlinearMpc(PARAMS, NmpcSettings())
-        if guess is not None:
-            controller._near_upright_guess = guess.__get__(controller)  # type: ignore[method-assign]
+        if held:  # the peer: the authors' guess, the measured state held at hover thrust
+            controller._near_upright_guess = lambda measured, target: controller._held_guess(measured)  # type: ignore[method-assign]
         iterations: list[float] = []
         original = controller._sqp_iteration
 
@@ -295,12 +295,8 @@ def test_the_near_upright_cold_start_flies_the_hover_lqr_law_and_converges_soone
         controller._sqp_iteration = counted  # type: ignore[method-assign]
         return controller, controller.step(0.0, x0, reference), iterations
 
-    def held(self, measured, target):
-        n = self.settings.horizon
-        return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
-
     controller, ours, our_steps = first_step()
-    _, peer, peer_steps = first_step(held)
+    _, peer, peer_steps = first_step(held=True)
     assert ours.status == peer.status == "optimal"
     assert len(peer_steps) == held_iterations and len(our_steps) == held_iterations - 1, (our_steps, peer_steps)
     np.testing.assert_allclose(ours.rotor_command, peer.rotor_command, atol=2e-3)
@@ -309,6 +305,24 @@ def test_the_near_upright_cold_start_flies_the_hover_lqr_law_and_converges_soone
     guess = controller._near_upright_guess(x0, target)
     assert np.array_equal(guess.x[0], x0)
     position = [I_X, I_X + 1, I_Z]
-    assert np.linalg.norm(guess.x[-1, position] - target[position]) < 0.5 * max(
-        np.linalg.norm(x0[position] - target[position]), 1e-9
-    ) or np.allclose(x0[position], target[position])
+    assert np.linalg.norm(guess.x[-1, position] - target[position]) < 0.5 * np.linalg.norm(
+        x0[position] - target[position]
+    )
+
+
+def test_without_a_hover_lqr_law_the_near_upright_cold_start_begins_from_the_held_state(monkeypatch) -> None:
+    """Should the Riccati equation have no stabilising solution, the NMPC still builds and flies:
+    its near-upright guess is then the measured state held at hover thrust."""
+
+    def no_solution(*args, **kwargs):
+        raise np.linalg.LinAlgError("no stabilising solution")
+
+    monkeypatch.setattr("autopilot.control.nmpc.scipy.linalg.solve_discrete_are", no_solution)
+    controller = NonlinearMpc(PARAMS, NmpcSettings())
+    assert controller._hover_law is None
+    scenario = make_scenario("step")
+    x0 = scenario.initial_state
+    guess = controller._near_upright_guess(x0, controller._reference_state(scenario.reference(0.0), x0))
+    np.testing.assert_array_equal(guess.x, np.tile(x0, (41, 1)))
+    np.testing.assert_array_equal(guess.u, np.tile(controller.u_trim, (40, 1)))
+    assert controller.step(0.0, x0, scenario.reference(0.0)).status == "optimal"

@@ -219,8 +219,10 @@ class MultipleShootingQp:
         """(N+1, 12): the diagonal of each node's state Hessian."""
         diag_x = self.state_weight.ravel().copy()
         diag_x[:NX] += 1.0  # dx_0 is fixed by its constraint
+        self.deviation_weight = (2.0 * s.r + reg) * np.eye(NU)
+        """The input Hessian of the default penalty r |u - u_s|^2 (whichever penalty flies)."""
         if s.input_penalty == "deviation":
-            self.input_weight = (2.0 * s.r + reg) * np.eye(NU)
+            self.input_weight = self.deviation_weight
         else:
             self.input_weight = 2.0 * s.r * np.ones((NU, NU)) + reg * np.eye(NU)
         blocks = [sp.diags(diag_x), sp.block_diag([sp.csc_matrix(np.triu(self.input_weight))] * n)]
@@ -638,7 +640,7 @@ class NonlinearMpc:
         a, b = a_all[0], b_all[0]
         # The input cost as the default penalty's, r |u - u_s|^2, whichever penalty flies: the
         # authors' r (sum u)^2 leaves the moments free, and its LQR law's gains on them explode.
-        q, r = np.diag(self.qp.state_weight[1]), (2.0 * self.settings.r + self.settings.regularisation) * np.eye(NU)
+        q, r = np.diag(self.qp.state_weight[1]), self.qp.deviation_weight
         try:
             riccati = scipy.linalg.solve_discrete_are(a, b, q, r)
             gain = np.linalg.solve(r + b.T @ riccati @ b, b.T @ riccati @ a)
@@ -653,9 +655,9 @@ class NonlinearMpc:
         held at hover thrust (the authors' guess; measured: 3 iterations against 4 on the step, 1
         against 2 at the path's start, 2 against 3 on regulation, the same first command), and
         it costs 40 small products where the righting trajectory's RK4 steps take 4-5 ms."""
-        n = self.settings.horizon
         if self._hover_law is None:
-            return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
+            return self._held_guess(measured)
+        n = self.settings.horizon
         a, b, gain = self._hover_law
         lo, hi = self._applied_bounds()
         x = np.empty((n + 1, NX))
@@ -665,6 +667,11 @@ class NonlinearMpc:
             u[k] = np.clip(self.u_trim - gain @ (x[k] - target), lo, hi)
             x[k + 1] = target + a @ (x[k] - target) + b @ (u[k] - self.u_trim)
         return _Plan(x=x, u=u, y=None)
+
+    def _held_guess(self, measured: FloatArray) -> _Plan:
+        """The measured state held at hover thrust over the horizon (the authors' first guess)."""
+        n = self.settings.horizon
+        return _Plan(x=np.tile(measured, (n + 1, 1)), u=np.tile(self.u_trim, (n, 1)), y=None)
 
     @staticmethod
     def _righting_goal(measured: FloatArray, target: FloatArray) -> FloatArray:

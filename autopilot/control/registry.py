@@ -237,7 +237,7 @@ def build_controller(name: str, config: Config) -> Controller:
         raise ControllerError(f"controller {name}: its factory raised {type(exc).__name__}: {exc}") from exc
     controller = _check_protocol(name, controller)
     if spec.trial_step:
-        _trial(name, controller, config)
+        trial_step(name, controller, config)
     return GuardedController(controller, name, hover_command(config))
 
 
@@ -245,7 +245,10 @@ def hover_command(config: Config) -> FloatArray:
     return np.full(N_ROTORS, hover_trim(config.vehicle))
 
 
-def _trial(name: str, controller: Controller, config: Config) -> None:
+def trial_step(name: str, controller: Controller, config: Config) -> None:
+    """The step every built controller takes before it flies (1 m up, at rest), then its reset:
+    ControllerError if it fails. It also moves a step's one-time costs (first calls into its
+    solvers' libraries) out of the flight."""
     hover = np.zeros(N_STATES)
     hover[I_Z] = 1.0  # 1 m up, at rest: a state every controller must be able to answer
     reference = Reference(position_m=np.array([0.0, 0.0, 1.0]), yaw_rad=0.0)

@@ -27,6 +27,7 @@ import numpy as np
 
 from autopilot.control.nmpc import NonlinearMpc
 from autopilot.control.protocol import ControlStep, StepStatus
+from autopilot.control.registry import trial_step
 from quadmpc.config import Config, NmpcSettings
 from quadmpc.scenarios import Reference, make_scenario
 from quadmpc.vehicle import I_GAMMA, I_X, I_Y, I_Z, N_ROTORS, N_STATES, FloatArray, VehicleParams, hover_trim
@@ -162,14 +163,10 @@ def fly_side_by_side(
     states = {name: np.empty((n_steps, N_STATES)) for name in controllers}
     fallbacks = dict.fromkeys(controllers, 0)
     references = np.empty((n_steps, 3))
-    # Each controller's trial step first, as `build_controller` gives every flown controller
-    # (1 m up, at rest), then reset: a first step's one-time costs (first calls into the solvers'
-    # libraries) belong to the start, as in flight, not to the cold start measured below.
-    hover = np.zeros(N_STATES)
-    hover[I_Z] = 1.0
-    for controller in controllers.values():
-        controller.step(0.0, hover, Reference(position_m=np.array([0.0, 0.0, 1.0]), yaw_rad=0.0))
-        controller.reset()
+    # Each controller's trial step first, as `build_controller` gives every flown controller: a
+    # first step's one-time costs belong to the start, as in flight, not to the cold start below.
+    for name, controller in controllers.items():
+        trial_step(name, controller, config)
     for k in range(n_steps):
         t = k * ts
         ref = scenario.reference(t)
