@@ -67,6 +67,68 @@ def test_kalman_gain_matches_the_steady_state_riccati_solution():
     np.testing.assert_allclose(est._kf.K, K, rtol=1e-5, atol=1e-9)
 
 
+def _full_updates(est: SubsystemEstimator) -> list[int]:
+    """Count the estimator's full filterpy updates (covariance and gain recomputed), by step."""
+    calls: list[int] = []
+    kf = est._kf
+    full = kf.update
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return full(*args, **kwargs)
+
+    kf.update = counted
+    return calls
+
+
+def test_a_converged_kalman_filter_holds_its_gain_and_estimates_as_the_full_recursion(monkeypatch):
+    """Once its gain stopped moving the filter updates x alone; the estimates stay the full
+    recursion's (its peer, never held) and the covariance is the DARE's posterior."""
+    import scipy.linalg
+
+    import autopilot.control.estimator as estimator_module
+
+    s = SYSTEMS["z"]
+
+    def make():
+        return SubsystemEstimator(s, s.B, kind="kalman", process_noise_state=1e-6, measurement_noise=1e-6)
+
+    held = make()
+    held_calls = _full_updates(held)
+    held_run = _run_linear(held, "z", -0.1, 120, rng=np.random.default_rng(3), sigma=1e-3)
+    monkeypatch.setattr(estimator_module, "CONVERGED_GAIN_CHANGE", -1.0)  # never converged
+    full = make()
+    full_calls = _full_updates(full)
+    full_run = _run_linear(full, "z", -0.1, 120, rng=np.random.default_rng(3), sigma=1e-3)
+
+    assert len(full_calls) == 119  # every update after the first measurement
+    assert 10 <= len(held_calls) <= 30  # converged in the first few seconds, then held
+    for a, b in zip(held_run, full_run, strict=True):
+        np.testing.assert_allclose(a.state, b.state, rtol=0, atol=1e-12)
+        assert a.disturbance == pytest.approx(b.disturbance, abs=1e-12)
+        np.testing.assert_allclose(a.state_std, b.state_std, rtol=1e-9)
+    A, C, R = held.A_aug, held.C_aug, held._r
+    prior = scipy.linalg.solve_discrete_are(A.T, C.T, held._q, R)
+    posterior = prior - prior @ C.T @ np.linalg.inv(C @ prior @ C.T + R) @ C @ prior
+    np.testing.assert_allclose(held._kf.P, posterior, rtol=1e-6, atol=1e-15)
+
+
+def test_a_sample_at_another_interval_takes_the_filter_off_its_held_gain():
+    """A measurement between control instants (another model, another covariance) is a full
+    update, and the gain is held again only once it has converged anew."""
+    s = SYSTEMS["z"]
+    est = SubsystemEstimator(s, s.B, kind="kalman", process_noise_state=1e-6, measurement_noise=1e-6)
+    _run_linear(est, "z", -0.1, 60)
+    calls = _full_updates(est)
+    est.update(np.zeros(2), 0.0)
+    assert calls == []  # converged: held
+    est.update(np.zeros(2), 0.0, interval_s=0.02)
+    assert len(calls) == 1
+    for _ in range(3):
+        est.update(np.zeros(2), 0.0)
+    assert len(calls) == 4  # the gain moved: full updates until it settles again
+
+
 def test_force_disturbance_column_is_the_velocity_zoh():
     s = SYSTEMS["x"]
     B_d = disturbance_input_matrix(VehicleParams(), s, "force")

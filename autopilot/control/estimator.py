@@ -90,6 +90,11 @@ NOISE_GROUPS: tuple[NoiseGroup, ...] = ("rate", "angle", "velocity", "position")
 """The state groups of `[noise]` and of the filter's covariances, in the 12-state's order (3 each)."""
 ANGLE_STATES = (3, 4, 5)
 
+CONVERGED_GAIN_CHANGE = 1e-13
+"""A Kalman gain that moved less than this (relative to its largest entry) since the last update
+has converged: the filter goes on with it held (`SubsystemEstimator._note_convergence`). About 450
+ulps of a unit gain, and 20 times the rounding cycle the recursion settles into."""
+
 
 def state_group(name: str) -> int:
     """The noise group (index into NOISE_GROUPS) of a subsystem state name."""
@@ -272,7 +277,7 @@ class SubsystemEstimator:
             self._sampled[key] = (phi[:m, :m], phi[:m, m:], self._q * (interval_s / ts))
         return self._sampled[key]
 
-    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf")
+    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf", "_previous_gain", "_converged")
     """What an update writes for the next (the Kalman filter's own state among it): saved and
     restored around the trial steps that prepare a feedback law (autopilot/control/linear_mpc.py)."""
 
@@ -281,6 +286,8 @@ class SubsystemEstimator:
         self._started = False
         self._last_measurement: FloatArray | None = None
         self._xa = np.zeros(self.n_aug)
+        self._previous_gain: FloatArray | None = None
+        self._converged = False
         if self.kind == "kalman":
             kf = KalmanFilter(dim_x=self.n_aug, dim_z=len(self.measured), dim_u=1)
             kf.F = self.A_aug.copy()
@@ -311,6 +318,7 @@ class SubsystemEstimator:
             self._kf.x = self._xa.reshape(-1, 1).copy()
             if previous.kind == "kalman":
                 self._kf.P = previous._kf.P.copy()
+            self._previous_gain, self._converged = None, False  # the new noise settings converge anew
         return True
 
     def steady_state_covariance(self) -> tuple[FloatArray, FloatArray]:
@@ -350,6 +358,25 @@ class SubsystemEstimator:
             innovation=innovation,
         )
 
+    def _note_convergence(self, gain: FloatArray | None) -> None:
+        """After a full Kalman update with the Ts model (`gain`; None: another interval's, which
+        moves the covariance off its fixed point): converged once the gain stopped moving.
+
+        The filter is time-invariant over Ts, so its covariance recursion does not depend on the
+        measurements and converges to the DARE's fixed point (the offset-free z filter in 15
+        steps); from then on filterpy's steady-state predict and update (x alone, with the gain
+        held) give the same estimate without the covariance products and the inverse. "Stopped
+        moving": within CONVERGED_GAIN_CHANGE of the last gain, relative to its largest entry;
+        at the fixed point the recursion only cycles through rounding (5e-15 on a gain of 1)."""
+        if gain is None:
+            self._previous_gain, self._converged = None, False
+            return
+        last = self._previous_gain
+        self._previous_gain = gain.copy()
+        if last is not None:
+            scale = float(np.max(np.abs(gain)))
+            self._converged = float(np.max(np.abs(gain - last))) <= CONVERGED_GAIN_CHANGE * scale
+
     def update(
         self,
         measured_state: FloatArray,
@@ -378,15 +405,23 @@ class SubsystemEstimator:
         if interval_s is not None and not self.takes_samples_between_steps:
             raise ValueError(f"estimator: the {self.kind} observer takes one measurement a period")
         if self.kind == "kalman":
-            if interval_s is None:
-                self._kf.predict(u=u)
+            kf = self._kf
+            converged = self._converged and interval_s is None
+            if converged:
+                kf.predict_steadystate(u=u)
+            elif interval_s is None:
+                kf.predict(u=u)
             else:
                 F, B, Q = self.sampled_model(interval_s)
-                self._kf.predict(u=u, B=B, F=F, Q=Q)
+                kf.predict(u=u, B=B, F=F, Q=Q)
             if known_drift is not None:
-                self._kf.x[: self.n, 0] += known_drift
-            self._kf.update(y.reshape(-1, 1))
-            self._xa = self._kf.x[:, 0].copy()
+                kf.x[: self.n, 0] += known_drift
+            if converged:
+                kf.update_steadystate(y.reshape(-1, 1))
+            else:
+                kf.update(y.reshape(-1, 1))
+                self._note_convergence(kf.K if interval_s is None else None)
+            self._xa = kf.x[:, 0].copy()
             residual = self._kf.y[:, 0].copy()
             covariance = self._kf.P
         else:
