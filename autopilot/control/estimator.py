@@ -277,7 +277,7 @@ class SubsystemEstimator:
             self._sampled[key] = (phi[:m, :m], phi[:m, m:], self._q * (interval_s / ts))
         return self._sampled[key]
 
-    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf", "_previous_gain", "_converged")
+    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf", "_previous_gain", "_converged", "_held_std")
     """What an update writes for the next (the Kalman filter's own state among it): saved and
     restored around the trial steps that prepare a feedback law (autopilot/control/linear_mpc.py)."""
 
@@ -288,6 +288,8 @@ class SubsystemEstimator:
         self._xa = np.zeros(self.n_aug)
         self._previous_gain: FloatArray | None = None
         self._converged = False
+        self._held_std: FloatArray | None = None
+        """The standard deviations of the held covariance (set on convergence)."""
         if self.kind == "kalman":
             kf = KalmanFilter(dim_x=self.n_aug, dim_z=len(self.measured), dim_u=1)
             kf.F = self.A_aug.copy()
@@ -344,12 +346,14 @@ class SubsystemEstimator:
         return self._steady
 
     def _innovation(self, residual: FloatArray) -> FloatArray:
+        if len(self.measured) == self.n:
+            return residual  # every state measured (a copy already)
         out = np.full(self.n, np.nan)
         out[list(self.measured)] = residual
         return out
 
-    def _estimate(self, covariance: FloatArray, innovation: FloatArray) -> Estimate:
-        std = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+    def _estimate(self, std: FloatArray, innovation: FloatArray) -> Estimate:
+        """`std`: of [x; d], from the covariance's diagonal (`_std`)."""
         return Estimate(
             state=self._xa[: self.n].copy(),
             disturbance=float(self._xa[self.n]) if self.has_disturbance else 0.0,
@@ -358,7 +362,7 @@ class SubsystemEstimator:
             innovation=innovation,
         )
 
-    def _note_convergence(self, gain: FloatArray | None) -> None:
+    def _note_convergence(self, gain: FloatArray | None, covariance: FloatArray) -> None:
         """After a full Kalman update with the Ts model (`gain`; None: another interval's, which
         moves the covariance off its fixed point): converged once the gain stopped moving.
 
@@ -367,7 +371,8 @@ class SubsystemEstimator:
         steps); from then on filterpy's steady-state predict and update (x alone, with the gain
         held) give the same estimate without the covariance products and the inverse. "Stopped
         moving": within CONVERGED_GAIN_CHANGE of the last gain, relative to its largest entry;
-        at the fixed point the recursion only cycles through rounding (5e-15 on a gain of 1)."""
+        at the fixed point the recursion only cycles through rounding (5e-15 on a gain of 1).
+        The covariance is then held too, and with it its standard deviations."""
         if gain is None:
             self._previous_gain, self._converged = None, False
             return
@@ -376,6 +381,8 @@ class SubsystemEstimator:
         if last is not None:
             scale = float(np.max(np.abs(gain)))
             self._converged = float(np.max(np.abs(gain - last))) <= CONVERGED_GAIN_CHANGE * scale
+            if self._converged:
+                self._held_std = _std(covariance)
 
     def update(
         self,
@@ -400,7 +407,7 @@ class SubsystemEstimator:
                 self._kf.x = start.reshape(-1, 1).copy()
             self._last_measurement = y
             covariance = self._p0 if self.kind == "kalman" else self.steady_state_covariance()[1]
-            return self._estimate(covariance, np.full(self.n, np.nan))
+            return self._estimate(_std(covariance), np.full(self.n, np.nan))
         u = np.array([[float(previous_input)]])
         if interval_s is not None and not self.takes_samples_between_steps:
             raise ValueError(f"estimator: the {self.kind} observer takes one measurement a period")
@@ -420,10 +427,13 @@ class SubsystemEstimator:
                 kf.update_steadystate(y.reshape(-1, 1))
             else:
                 kf.update(y.reshape(-1, 1))
-                self._note_convergence(kf.K if interval_s is None else None)
+                self._note_convergence(kf.K if interval_s is None else None, kf.P)
             self._xa = kf.x[:, 0].copy()
-            residual = self._kf.y[:, 0].copy()
-            covariance = self._kf.P
+            residual = kf.y[:, 0].copy()
+            if converged and self._held_std is not None:
+                self._last_measurement = y
+                return self._estimate(self._held_std, self._innovation(residual))
+            covariance = kf.P
         else:
             # The report's predictor: x_k = A x_{k-1} + B u_{k-1} + L (C x_{k-1} - y_{k-1}).
             xa, last = self._xa, self._last_measurement
@@ -434,7 +444,12 @@ class SubsystemEstimator:
                 self._xa[: self.n] += known_drift
             covariance = self.steady_state_covariance()[1]
         self._last_measurement = y
-        return self._estimate(covariance, self._innovation(residual))
+        return self._estimate(_std(covariance), self._innovation(residual))
+
+
+def _std(covariance: FloatArray) -> FloatArray:
+    """The standard deviations on a covariance's diagonal (a rounding-negative variance as 0)."""
+    return np.sqrt(np.maximum(np.diag(covariance), 0.0))
 
 
 def measured_indices(system: DiscreteSubsystem, unmeasured: tuple[str, ...]) -> tuple[int, ...]:
