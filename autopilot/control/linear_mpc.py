@@ -338,7 +338,8 @@ class LinearMpcController:
         vehicle = self.config.vehicle
         # merge_inputs' u = u_s + sum_k t_k v_k as one product with the rotor combinations as columns.
         v = np.array([inputs[name] for name in SUBSYSTEMS])
-        rotors = np.clip(self.u_s + self._rotor_map @ v, vehicle.rotor_min, vehicle.rotor_max)
+        # np.minimum(np.maximum()) is np.clip to the bit, at half its per-call cost on four numbers.
+        rotors = np.minimum(np.maximum(self.u_s + self._rotor_map @ v, vehicle.rotor_min), vehicle.rotor_max)
         return ControlStep(
             rotor_command=rotors,
             status=worst,
@@ -353,7 +354,9 @@ class LinearMpcController:
             disturbance_std={n: filtered.disturbance_std[n] for n in self._planned_disturbance},
             target_state=target,
             predicted_states=predicted,
-            predicted_commands=np.clip(self.u_s + planned @ self._rotor_map.T, vehicle.rotor_min, vehicle.rotor_max),
+            predicted_commands=np.minimum(
+                np.maximum(self.u_s + planned @ self._rotor_map.T, vehicle.rotor_min), vehicle.rotor_max
+            ),
         )
 
     def prepare_feedback(self, time_usec: int, reference: Reference) -> FeedbackLaw | None:
