@@ -306,14 +306,19 @@ class AutopilotService:
         state = course_state(fields, self.home, self.previous_state)
         self.previous_state = state
         tic = time.perf_counter()
-        self._apply_ground_control(t_us, state)
         early = self.core.answer_from_law(t_us, state) if self._feedback else None
         answered_wall: float | None = None
         if early is not None:
-            # The prepared law's command leaves now; the step follows, off the answer's path.
+            # The prepared law's command leaves now; the ground station's intent and the step
+            # follow, off the answer's path. The law was prepared for the intent applied at the
+            # last state, as a held state's answer is; what the intent changes now (armed, the
+            # reference, a retuned controller once this step has run) applies from the next state.
             self._send_control(t_us, early, True, sender)
             answered_wall = time.perf_counter() - tic
             self._give_way()
+            self._apply_ground_control(t_us, state, defer_swap=True)
+        else:
+            self._apply_ground_control(t_us, state)
         stepping = (t_us, sender, state, tic)
         outer = (self._stepping, self._answered_early, self._standing_in)
         self._stepping, self._answered_early, self._standing_in = (
@@ -338,6 +343,11 @@ class AutopilotService:
             self._answer_control(t_us, sender, state, decision, answered_wall, sent=True)
         else:
             self._answer_control(t_us, sender, state, decision, time.perf_counter() - tic)
+        if self._deferred_swap is not None and not self._in_alarm:
+            # Heard after the law's answer, or by the stand-in of a step that ran late behind it
+            # (never swapped from the stand-in itself: the outer step is still running).
+            swap, self._deferred_swap = self._deferred_swap, None
+            self._apply_intent(dataclasses.replace(swap, armed=self.core.armed, reference=None))
         if self._feedback:
             self.core.prepare_next()
         self._collect()
@@ -450,15 +460,17 @@ class AutopilotService:
         finally:
             self._in_alarm = False
 
-    def _apply_ground_control(self, t_us: int, state: FloatArray) -> None:
-        """The ground station's intent for the state at t_us applied to the core (no-op without links)."""
+    def _apply_ground_control(self, t_us: int, state: FloatArray, defer_swap: bool = False) -> None:
+        """The ground station's intent for the state at t_us applied to the core (no-op without
+        links); a rebuilt controller in it waits for this instant's step with `defer_swap`."""
         if self.ground_control is not None:
             # The ground station's modes decide armed and reference; a rebuilt controller (PARAM_SET)
             # is swapped in here, between two steps. Never blocks: the links have their own thread.
             intent = self.ground_control.on_state(t_us, state, self.core.command)
-            if intent.controller is not None and self._in_alarm:
-                # Heard by the stand-in while a late step still solves: that step's controller
-                # stays until it has returned (handle_state swaps this one in then).
+            if intent.controller is not None and (self._in_alarm or defer_swap):
+                # Heard by the stand-in while a late step still solves, or after a law's answer
+                # whose step (the answer's check) is still to run: that step's controller stays
+                # until it has returned (handle_state swaps this one in then).
                 self._deferred_swap = intent
                 intent = dataclasses.replace(intent, controller=None)
             self._apply_intent(intent)

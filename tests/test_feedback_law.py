@@ -353,3 +353,101 @@ def test_a_step_running_late_behind_its_laws_answer_is_not_answered_again(tmp_pa
     assert counters["feedback_answers"] >= 8 and counters["feedback_mismatches"] == counters["feedback_answers"]
     assert np.allclose(error[np.isfinite(error)], 0.01)
     assert "feedback law's answer was 0.01 off" in err
+
+
+def test_a_retune_heard_after_a_laws_answer_waits_for_that_instants_step(tmp_path: Path) -> None:
+    """Real time over UDP, the test the simulator (ground plane) and the ground station: a state
+    at every control instant, each answered by the law where it applies; the vehicle armed, sent
+    up to 30 m, and MPC_R set to ten times its value during the climb. The rebuilt controller is
+    swapped in after the step of the instant at which it was heard, so every law's answer is
+    checked against the step of the controller that prepared it: the record shows the law
+    answering before and after the retune, and never off its step. (Swapped in before that step,
+    the old tuning's law is checked against the new tuning's step: a mismatch, 5 runs in 5.)"""
+    from gcs_harness import GcsClient, Heartbeats
+
+    from quadmpc.mavlink_transport import free_udp_port
+    from quadmpc.mavlink_transport import mavlink2 as m
+
+    sim_link = UdpMavlinkEndpoint("127.0.0.1", 0, 1, SITL_COMPONENT_ID)
+    gcs_port = free_udp_port()
+    autopilot = subprocess.Popen(
+        [sys.executable, "-m", "autopilot", "--controller", "offset-free", "--clock", "realtime"]
+        + ["--sim-port", str(sim_link.address[1]), "--no-telemetry", "--record", str(tmp_path / "a.npz")]
+        + ["--gcs-port", str(gcs_port), "--api-port", str(free_udp_port())],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    client = GcsClient(gcs_port)
+    config = Config()
+    sim = Simulator(config, np.zeros(12), ground=True)
+    rebuilt_at: int | None = None
+    armed = False
+
+    def fly_one_instant(address, instant: int) -> None:
+        """One state (a control instant) out, its answer flown for Ts."""
+        nonlocal rebuilt_at, armed
+        sent = sim.time_usec
+        sim_link.send_to(sim.state_message(), address)
+        answer = None
+        wait_until = time.monotonic() + 2.0
+        while answer is None and time.monotonic() < wait_until:
+            sim_link.wait_readable(0.05)
+            for message, _sender in sim_link.receive():
+                if message.get_type() == "HIL_ACTUATOR_CONTROLS" and message.time_usec == sent:
+                    answer = message
+        assert answer is not None, f"no answer to the state at {sent} us"
+        sim.held_command = np.array(answer.controls[:4]) * 1.5
+        sim.motors_running = bool(answer.mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+        for _ in range(round(TS_US / sim.period_us)):
+            sim.advance()
+        while (reply := client.conn.recv_match(type=["STATUSTEXT", "COMMAND_ACK"], blocking=False)) is not None:
+            if reply.get_type() == "COMMAND_ACK" and reply.command == 400:
+                armed = armed or reply.result == m.MAV_RESULT_ACCEPTED
+            elif reply.get_type() == "STATUSTEXT" and "rebuilt" in reply.text and rebuilt_at is None:
+                rebuilt_at = sent
+        time.sleep(0.03)  # a state every 30 ms of wall time: the rebuild's trial runs meanwhile
+
+    try:
+        address = None
+        deadline = time.monotonic() + 30
+        while address is None:  # its heartbeat says where it is
+            assert time.monotonic() < deadline and autopilot.poll() is None, "the autopilot did not start"
+            sim_link.wait_readable(0.5)
+            for message, sender in sim_link.receive():
+                if message.get_type() == "HEARTBEAT":
+                    address = sender
+        with Heartbeats(client):
+            instant = 0
+            while not armed:  # until the link is healthy and the vehicle arms
+                assert instant < 50, "the vehicle did not arm"
+                if instant % 5 == 4:
+                    client.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+                fly_one_instant(address, instant)
+                instant += 1
+            client.mav.command_long_send(1, 1, 22, 0, 0, 0, 0, math.nan, 0, 0, 30.0)
+            for _ in range(10):  # into the climb
+                fly_one_instant(address, instant)
+                instant += 1
+            client.mav.param_set_send(1, 1, b"MPC_R", 10.0 * config.mpc.r, m.MAV_PARAM_TYPE_REAL32)
+            after = 0
+            while after < 30:
+                assert instant < 400, "no rebuild"
+                fly_one_instant(address, instant)
+                instant += 1
+                after += rebuilt_at is not None
+    finally:
+        client.conn.close()
+        autopilot.terminate()
+        _, err = autopilot.communicate(timeout=30)
+        sim_link.close()
+    assert autopilot.returncode == 0, err[-2000:]
+    assert rebuilt_at is not None and "swapped in" in err, err[-2000:]
+    with np.load(tmp_path / "a.npz") as record:
+        counters = {k.removeprefix("counter_"): int(record[k]) for k in record.files if k.startswith("counter_")}
+        error = np.asarray(record["feedback_error"], dtype=float)
+        times = np.asarray(record["time_usec"])
+    by_law = np.isfinite(error)
+    assert by_law[times < rebuilt_at].sum() >= 10 and by_law[times > rebuilt_at].sum() >= 10, (by_law, rebuilt_at)
+    assert counters["feedback_mismatches"] == 0 and np.max(error[by_law]) < 1e-6, np.nanmax(error)

@@ -90,6 +90,12 @@ def test_param_set_retunes_the_real_autopilot_and_the_log_shows_it(tmp_path):
     [(first_short,)] = rows(log, "SELECT MIN(t_s) FROM autopilot_prediction WHERE run = 1 AND states_rows = 11")
     [(first_lmpc,)] = rows(log, "SELECT MIN(t_s) FROM autopilot_status WHERE run = 1 AND controller = 'lmpc'")
     assert rows(log, "SELECT COUNT(*) FROM gaps WHERE service = 'autopilot'")[0][0] == 0
+    # The feedback law answered control instants in this flight too, and through both rebuilds
+    # no answer was off its step (test_feedback_law holds a rebuild heard at a law's instant).
+    [(answers, mismatches)] = rows(
+        log, "SELECT MAX(feedback_answers), MAX(feedback_mismatches) FROM autopilot_status WHERE run = 1"
+    )
+    assert answers >= 5 and mismatches == 0, (answers, mismatches)
     # And each tuning flew as it should (z from the estimate topic, course frame): the offset-free
     # MPC with N = 10 held 2 m (the swapped-in controller's Kalman filter starts from no
     # disturbance, so it sags first, about 5 cm as on the path's start, then recovers); the lmpc,
