@@ -302,18 +302,27 @@ def in_process_costs(states: int) -> dict[str, float]:
 PAIRS = 5
 """Lockstep flights and bare links measured back to back, in pairs: on a shared machine the bare
 link alone moved from 44 to 270 us a round trip between runs minutes apart, so each ratio is of a
-flight and the bare link just after it, and the medians are reported. Five, not three: the pairs
+flight and the bare link around it (the mean of one run just before and one just after), and the
+medians are reported. Five, not three: the pairs
 of one run spread from 0.43 to 0.62 (three runs of 3 pairs each on this VM), and the median of
 three moved with a single slow pair."""
 
 
 def run(quick: bool = False) -> dict[str, Any]:
+    from quadmpc.config import SitlSettings
+
     duration = 10.0 if quick else 40.0
     pairs = []
+    states = int(round(duration * SitlSettings().state_rate_hz))
     for _ in range(1 if quick else PAIRS):
+        # The bare link just before and just after the flight, their mean its peer: on this VM the
+        # bare link alone moves by 2x within seconds, and one measurement on one side of the
+        # flight made single pairs read 0.37 or 1.13.
+        before = bare_link_round_trips(states)
         s, a = fly_parts(duration, "lockstep")
         states = int(len(s["time_usec"]))
-        pairs.append((float(s["flight_wall_s"]) / bare_link_round_trips(states), s, a))
+        bare_s = 0.5 * (before + bare_link_round_trips(states))
+        pairs.append((float(s["flight_wall_s"]) / bare_s, s, a))
     # The pair with the median ratio speaks for all: its walls, its records' breakdown.
     pairs.sort(key=lambda pair: pair[0])
     ratios = [1.0 / p[0] for p in pairs]
@@ -371,7 +380,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     print(
         f"   bare link, same {states} round trips: {bare_wall:.3f} s, {result['bare_link_round_trips_per_s']:.0f}/s, "
         f"real-time factor {result['bare_link_real_time_factor']:.0f}; loop / bare = "
-        f"{result['ratio_loop_to_bare_link']:.3f} (median of {len(ratios)} pairs flown back to back:"
+        f"{result['ratio_loop_to_bare_link']:.3f} (median of {len(ratios)} flights, each against the bare link"
+        f" just before and after it:"
         f" {', '.join(f'{r:.3f}' for r in sorted(ratios))})"
     )
     print(
