@@ -28,7 +28,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -40,6 +44,26 @@ from quadmpc.launch.closed_loop import run_closed_loop
 from quadmpc.linearisation import SUBSYSTEMS, SubsystemName, subsystem_state
 from quadmpc.scenarios import Reference
 from quadmpc.vehicle import FloatArray
+
+
+@contextmanager
+def osqp_notices_silenced() -> Iterator[None]:
+    """The process's standard output (file descriptor 1) sent to /dev/null meanwhile.
+
+    OSQP 1.0's C library prints "Polishing not needed - no active set detected at optimal point"
+    on every polished solve that ends with no active constraint, whatever its `verbose` setting
+    (the print is not behind it): 6,864 lines in one run of this benchmark. Python's own output
+    is flushed first and comes back whole afterwards."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as sink:
+            os.dup2(sink.fileno(), 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def _stats(samples_s: list[float], cpu_s: list[float] | None = None) -> dict[str, float]:
@@ -221,107 +245,108 @@ def _per_qp(controller: LinearMpcController, qps: list[QpRecord], repeats: int) 
 
 def run(quick: bool = False, config: Config | None = None) -> dict[str, Any]:
     """Measure and print; returns the numbers as a dict."""
-    config = config or load_config(None)
-    biased = config.replace("disturbance", rotor_bias=-0.1)
-    record = run_closed_loop(biased, "mpc-path", "offset-free")
-    states = list(record.state)
-    references = [Reference(r[:3].copy(), float(r[3])) for r in record.reference]
-    repeats = 1 if quick else 5
+    with osqp_notices_silenced():  # the measurements; their report follows
+        config = config or load_config(None)
+        biased = config.replace("disturbance", rotor_bias=-0.1)
+        record = run_closed_loop(biased, "mpc-path", "offset-free")
+        states = list(record.state)
+        references = [Reference(r[:3].copy(), float(r[3])) for r in record.reference]
+        repeats = 1 if quick else 5
 
-    def controller(qp_solver: str, shortcut: bool = True) -> LinearMpcController:
-        return LinearMpcController(
-            config.replace("mpc", qp_solver=qp_solver, explicit_shortcut=shortcut), offset_free=False
-        )
+        def controller(qp_solver: str, shortcut: bool = True) -> LinearMpcController:
+            return LinearMpcController(
+                config.replace("mpc", qp_solver=qp_solver, explicit_shortcut=shortcut), offset_free=False
+            )
 
-    solvers_compared = ("active-set", "daqp", "osqp")
-    contenders: dict[str, LinearMpcController] = {}
-    for solver in solvers_compared:
-        contenders[f"step_{solver.replace('-', '_')}"] = controller(solver)
-    for solver in solvers_compared:
-        contenders[f"step_{solver.replace('-', '_')}_no_shortcut"] = controller(solver, shortcut=False)
-    free = LinearMpcController(biased, offset_free=True)
-    contenders["offset_free_step"] = free
-    times: dict[str, list[float]] = {key: [] for key in contenders}
-    cpu_times: dict[str, list[float]] = {key: [] for key in contenders}
-    for _ in range(repeats):
-        for key, c in contenders.items():  # interleaved, so load changes hit all alike
-            wall, cpu = _replay(c, states, references)
-            times[key] += wall
-            cpu_times[key] += cpu
+        solvers_compared = ("active-set", "daqp", "osqp")
+        contenders: dict[str, LinearMpcController] = {}
+        for solver in solvers_compared:
+            contenders[f"step_{solver.replace('-', '_')}"] = controller(solver)
+        for solver in solvers_compared:
+            contenders[f"step_{solver.replace('-', '_')}_no_shortcut"] = controller(solver, shortcut=False)
+        free = LinearMpcController(biased, offset_free=True)
+        contenders["offset_free_step"] = free
+        times: dict[str, list[float]] = {key: [] for key in contenders}
+        cpu_times: dict[str, list[float]] = {key: [] for key in contenders}
+        for _ in range(repeats):
+            for key, c in contenders.items():  # interleaved, so load changes hit all alike
+                wall, cpu = _replay(c, states, references)
+                times[key] += wall
+                cpu_times[key] += cpu
 
-    # Estimator update alone (every configured subsystem), on the same measurements.
-    est_t = []
-    for _ in range(repeats):
-        for e in free.estimators.values():
-            e.reset()
-        for x in states:
-            tic = time.perf_counter()
+        # Estimator update alone (every configured subsystem), on the same measurements.
+        est_t = []
+        for _ in range(repeats):
             for e in free.estimators.values():
-                e.update(subsystem_state(x, e.system.spec), 0.0)
-            est_t.append(time.perf_counter() - tic)
+                e.reset()
+            for x in states:
+                tic = time.perf_counter()
+                for e in free.estimators.values():
+                    e.update(subsystem_state(x, e.system.spec), 0.0)
+                est_t.append(time.perf_counter() - tic)
 
-    # The QPs the hand-written active set gets on the path, solved again one by one.
-    qps = _path_qps(contenders["step_active_set"], states, references)
-    per_qp = _per_qp(contenders["step_active_set"], qps, repeats=3 if quick else 10)
+        # The QPs the hand-written active set gets on the path, solved again one by one.
+        qps = _path_qps(contenders["step_active_set"], states, references)
+        per_qp = _per_qp(contenders["step_active_set"], qps, repeats=3 if quick else 10)
 
-    # How often each solver ran, and how far the inputs are from OSQP's (every QP solved).
-    by_solver = {s: contenders[f"step_{s.replace('-', '_')}"] for s in solvers_compared}
-    no_shortcut = {s: contenders[f"step_{s.replace('-', '_')}_no_shortcut"] for s in solvers_compared}
-    for c in (*by_solver.values(), *no_shortcut.values()):
-        c.reset()
-    solver_counts: dict[str, dict[str, int]] = {s: {} for s in solvers_compared}
-    iterations: dict[str, list[int]] = {s: [] for s in solvers_compared}
-    worst = {"active_set_vs_osqp": 0.0, "daqp_vs_osqp": 0.0, "daqp_vs_active_set": 0.0}
-    for k, (x, ref) in enumerate(zip(states, references)):
-        for s, c in by_solver.items():
-            c.step(0.2 * k, x, ref)
-            for sub in c.last_subsystem_steps.values():
-                solver_counts[s][sub.solver] = solver_counts[s].get(sub.solver, 0) + 1
-                if sub.solver == s:
-                    iterations[s].append(sub.iterations)
-        inputs = {s: c.step(0.2 * k, x, ref).subsystem_inputs for s, c in no_shortcut.items()}
-        for key, (a, b) in {
-            "active_set_vs_osqp": ("active-set", "osqp"),
-            "daqp_vs_osqp": ("daqp", "osqp"),
-            "daqp_vs_active_set": ("daqp", "active-set"),
-        }.items():
-            worst[key] = max(worst[key], max(abs(inputs[a][n] - inputs[b][n]) for n in inputs[a]))
+        # How often each solver ran, and how far the inputs are from OSQP's (every QP solved).
+        by_solver = {s: contenders[f"step_{s.replace('-', '_')}"] for s in solvers_compared}
+        no_shortcut = {s: contenders[f"step_{s.replace('-', '_')}_no_shortcut"] for s in solvers_compared}
+        for c in (*by_solver.values(), *no_shortcut.values()):
+            c.reset()
+        solver_counts: dict[str, dict[str, int]] = {s: {} for s in solvers_compared}
+        iterations: dict[str, list[int]] = {s: [] for s in solvers_compared}
+        worst = {"active_set_vs_osqp": 0.0, "daqp_vs_osqp": 0.0, "daqp_vs_active_set": 0.0}
+        for k, (x, ref) in enumerate(zip(states, references)):
+            for s, c in by_solver.items():
+                c.step(0.2 * k, x, ref)
+                for sub in c.last_subsystem_steps.values():
+                    solver_counts[s][sub.solver] = solver_counts[s].get(sub.solver, 0) + 1
+                    if sub.solver == s:
+                        iterations[s].append(sub.iterations)
+            inputs = {s: c.step(0.2 * k, x, ref).subsystem_inputs for s, c in no_shortcut.items()}
+            for key, (a, b) in {
+                "active_set_vs_osqp": ("active-set", "osqp"),
+                "daqp_vs_osqp": ("daqp", "osqp"),
+                "daqp_vs_active_set": ("daqp", "active-set"),
+            }.items():
+                worst[key] = max(worst[key], max(abs(inputs[a][n] - inputs[b][n]) for n in inputs[a]))
 
-    peer = CvxpyLinearMpc(by_solver["active-set"])
-    peer_steps = 20 if quick else 100
-    peer_t = []
-    for x, ref in zip(states[:peer_steps], references[:peer_steps]):
-        tic = time.perf_counter()
-        peer.step(x, ref)
-        peer_t.append(time.perf_counter() - tic)
+        peer = CvxpyLinearMpc(by_solver["active-set"])
+        peer_steps = 20 if quick else 100
+        peer_t = []
+        for x, ref in zip(states[:peer_steps], references[:peer_steps]):
+            tic = time.perf_counter()
+            peer.step(x, ref)
+            peer_t.append(time.perf_counter() - tic)
 
-    result: dict[str, Any] = {key: _stats(t, cpu_times[key]) for key, t in times.items()}
-    result["default_qp_solver"] = config.mpc.qp_solver
-    result["estimator_update"] = _stats(est_t)
-    result["cvxpy_osqp_dpp_step"] = peer_stats = _stats(peer_t)
-    result["per_qp"] = per_qp
-    result["subsystem_solves"] = solver_counts
-    result["solver_iterations"] = {
-        s: {"median": float(np.median(its)) if its else 0.0, "max": int(max(its, default=0))}
-        for s, its in iterations.items()
-    }
-    result["max_input_difference_no_shortcut"] = worst
-    result["peer_over"] = {
-        key: {
-            "median": peer_stats["median_us"] / result[key]["median_us"],
-            "p99": peer_stats["p99_us"] / result[key]["p99_us"],
+        result: dict[str, Any] = {key: _stats(t, cpu_times[key]) for key, t in times.items()}
+        result["default_qp_solver"] = config.mpc.qp_solver
+        result["estimator_update"] = _stats(est_t)
+        result["cvxpy_osqp_dpp_step"] = peer_stats = _stats(peer_t)
+        result["per_qp"] = per_qp
+        result["subsystem_solves"] = solver_counts
+        result["solver_iterations"] = {
+            s: {"median": float(np.median(its)) if its else 0.0, "max": int(max(its, default=0))}
+            for s, its in iterations.items()
         }
-        for key in contenders
-    }
-    hand, ours = per_qp["active_set"], per_qp["daqp_warm"]
-    result["daqp_ahead"] = {
-        clock: all(
-            ours[f"{prefix}{q}_us"] < hand[f"{prefix}{q}_us"]
-            and result["step_daqp"][f"{prefix}{q}_us"] < result["step_active_set"][f"{prefix}{q}_us"]
-            for q in ("median", "p99")
-        )
-        for clock, prefix in (("wall", ""), ("cpu", "cpu_"))
-    }
+        result["max_input_difference_no_shortcut"] = worst
+        result["peer_over"] = {
+            key: {
+                "median": peer_stats["median_us"] / result[key]["median_us"],
+                "p99": peer_stats["p99_us"] / result[key]["p99_us"],
+            }
+            for key in contenders
+        }
+        hand, ours = per_qp["active_set"], per_qp["daqp_warm"]
+        result["daqp_ahead"] = {
+            clock: all(
+                ours[f"{prefix}{q}_us"] < hand[f"{prefix}{q}_us"]
+                and result["step_daqp"][f"{prefix}{q}_us"] < result["step_active_set"][f"{prefix}{q}_us"]
+                for q in ("median", "p99")
+            )
+            for clock, prefix in (("wall", ""), ("cpu", "cpu_"))
+        }
 
     def cpu_columns(s: dict[str, float]) -> str:
         if "cpu_median_us" not in s:
