@@ -277,7 +277,7 @@ class SubsystemEstimator:
             self._sampled[key] = (phi[:m, :m], phi[:m, m:], self._q * (interval_s / ts))
         return self._sampled[key]
 
-    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf", "_previous_gain", "_converged", "_held_std")
+    STEP_STATE = ("_started", "_last_measurement", "_xa", "_kf", "_previous_gain", "_held_std")
     """What an update writes for the next (the Kalman filter's own state among it): saved and
     restored around the trial steps that prepare a feedback law (autopilot/control/linear_mpc.py)."""
 
@@ -287,9 +287,9 @@ class SubsystemEstimator:
         self._last_measurement: FloatArray | None = None
         self._xa = np.zeros(self.n_aug)
         self._previous_gain: FloatArray | None = None
-        self._converged = False
         self._held_std: FloatArray | None = None
-        """The standard deviations of the held covariance (set on convergence)."""
+        """Once the Kalman gain has converged, the standard deviations of the covariance held with
+        it (the filter then runs steady-state); None before."""
         if self.kind == "kalman":
             kf = KalmanFilter(dim_x=self.n_aug, dim_z=len(self.measured), dim_u=1)
             kf.F = self.A_aug.copy()
@@ -320,7 +320,7 @@ class SubsystemEstimator:
             self._kf.x = self._xa.reshape(-1, 1).copy()
             if previous.kind == "kalman":
                 self._kf.P = previous._kf.P.copy()
-            self._previous_gain, self._converged = None, False  # the new noise settings converge anew
+            self._previous_gain, self._held_std = None, None  # the new noise settings converge anew
         return True
 
     def steady_state_covariance(self) -> tuple[FloatArray, FloatArray]:
@@ -373,16 +373,12 @@ class SubsystemEstimator:
         moving": within CONVERGED_GAIN_CHANGE of the last gain, relative to its largest entry;
         at the fixed point the recursion only cycles through rounding (5e-15 on a gain of 1).
         The covariance is then held too, and with it its standard deviations."""
+        last, self._previous_gain, self._held_std = self._previous_gain, None, None
         if gain is None:
-            self._previous_gain, self._converged = None, False
             return
-        last = self._previous_gain
         self._previous_gain = gain.copy()
-        if last is not None:
-            scale = float(np.max(np.abs(gain)))
-            self._converged = float(np.max(np.abs(gain - last))) <= CONVERGED_GAIN_CHANGE * scale
-            if self._converged:
-                self._held_std = _std(covariance)
+        if last is not None and np.max(np.abs(gain - last)) <= CONVERGED_GAIN_CHANGE * np.max(np.abs(gain)):
+            self._held_std = _std(covariance)
 
     def update(
         self,
@@ -413,8 +409,8 @@ class SubsystemEstimator:
             raise ValueError(f"estimator: the {self.kind} observer takes one measurement a period")
         if self.kind == "kalman":
             kf = self._kf
-            converged = self._converged and interval_s is None
-            if converged:
+            held = self._held_std if interval_s is None else None
+            if held is not None:
                 kf.predict_steadystate(u=u)
             elif interval_s is None:
                 kf.predict(u=u)
@@ -423,17 +419,14 @@ class SubsystemEstimator:
                 kf.predict(u=u, B=B, F=F, Q=Q)
             if known_drift is not None:
                 kf.x[: self.n, 0] += known_drift
-            if converged:
+            if held is not None:
                 kf.update_steadystate(y.reshape(-1, 1))
             else:
                 kf.update(y.reshape(-1, 1))
                 self._note_convergence(kf.K if interval_s is None else None, kf.P)
             self._xa = kf.x[:, 0].copy()
             residual = kf.y[:, 0].copy()
-            if converged and self._held_std is not None:
-                self._last_measurement = y
-                return self._estimate(self._held_std, self._innovation(residual))
-            covariance = kf.P
+            std = held if held is not None else _std(kf.P)
         else:
             # The report's predictor: x_k = A x_{k-1} + B u_{k-1} + L (C x_{k-1} - y_{k-1}).
             xa, last = self._xa, self._last_measurement
@@ -442,9 +435,9 @@ class SubsystemEstimator:
             self._xa = self.A_aug @ xa + self.B_aug[:, 0] * u[0, 0] + self.L @ (self.C_aug @ xa - last)
             if known_drift is not None:
                 self._xa[: self.n] += known_drift
-            covariance = self.steady_state_covariance()[1]
+            std = _std(self.steady_state_covariance()[1])
         self._last_measurement = y
-        return self._estimate(_std(covariance), self._innovation(residual))
+        return self._estimate(std, self._innovation(residual))
 
 
 def _std(covariance: FloatArray) -> FloatArray:
