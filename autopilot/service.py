@@ -335,22 +335,25 @@ class AutopilotService:
             # the core holds what the stand-in left, not the late step's bookkeeping.
             self._answered_late = None
             self.core.command, self.core.next_control_us = self._late_schedule
-            swap, self._deferred_swap = self._deferred_swap, None
-            if swap is not None:  # only its controller: armed and reference have moved on since
-                self._apply_intent(dataclasses.replace(swap, armed=self.core.armed, reference=None))
+            self._swap_in_deferred()
             return
         if answered_wall is not None:
             self._answer_control(t_us, sender, state, decision, answered_wall, sent=True)
         else:
             self._answer_control(t_us, sender, state, decision, time.perf_counter() - tic)
-        if self._deferred_swap is not None and not self._in_alarm:
-            # Heard after the law's answer, or by the stand-in of a step that ran late behind it
-            # (never swapped from the stand-in itself: the outer step is still running).
-            swap, self._deferred_swap = self._deferred_swap, None
-            self._apply_intent(dataclasses.replace(swap, armed=self.core.armed, reference=None))
+        if not self._in_alarm:  # the stand-in never swaps: the step it stands in for still runs
+            self._swap_in_deferred()
         if self._feedback:
             self.core.prepare_next()
         self._collect()
+
+    def _swap_in_deferred(self) -> None:
+        """A rebuilt controller that waited for a step to return (heard after the law's answer,
+        or by the stand-in of a late step), swapped in now: only the controller, since armed and
+        the reference were applied when its intent was heard."""
+        swap, self._deferred_swap = self._deferred_swap, None
+        if swap is not None:
+            self._apply_intent(dataclasses.replace(swap, armed=self.core.armed, reference=None))
 
     def _collect(self) -> None:
         """The state's answer and everything after it are done: the collector's turn (real time;
