@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_link_harness import autopilot_address
 
 from quadmpc.config import ZenohSettings, config_from_dict
 from quadmpc.mavlink_transport import SITL_COMPONENT_ID, UdpMavlinkEndpoint, free_tcp_port
@@ -71,18 +72,11 @@ def test_status_measures_link_health_and_deadline_misses(tmp_path: Path) -> None
     try:
         config = config_from_dict({})
         sim = Simulator(config, np.r_[np.zeros(11), 1.0])
-        autopilot_address = None
-        deadline = time.monotonic() + 30
-        while autopilot_address is None:  # its heartbeat says where it is
-            assert time.monotonic() < deadline and autopilot.poll() is None, "the autopilot did not start"
-            sim_link.wait_readable(0.5)
-            for message, sender in sim_link.receive():
-                if message.get_type() == "HEARTBEAT":
-                    autopilot_address = sender
+        address = autopilot_address(sim_link, autopilot)
         # 3 s of states at 50 Hz in real time (the autopilot's steps at 1.0 and 1.2 s sleep 0.3 s).
         start = time.monotonic()
         for _ in range(150):
-            sim_link.send_to(sim.state_message(), autopilot_address)
+            sim_link.send_to(sim.state_message(), address)
             sim.advance()
             sim_link.wait_readable(0.0)
             list(sim_link.receive())

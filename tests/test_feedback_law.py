@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_link_harness import autopilot_address
 
 from autopilot.control.linear_mpc import LinearFeedbackLaw, make_lmpc, make_offset_free
 from autopilot.control.protocol import ControlStep, FeedbackLaw
@@ -313,14 +314,7 @@ def test_a_step_running_late_behind_its_laws_answer_is_not_answered_again(tmp_pa
         config = Config()
         hover = hover_trim(config.vehicle)
         sim = Simulator(config, np.r_[np.zeros(11), 1.0])
-        address = None
-        deadline = time.monotonic() + 30
-        while address is None:  # its heartbeat says where it is
-            assert time.monotonic() < deadline and autopilot.poll() is None, "the autopilot did not start"
-            sim_link.wait_readable(0.5)
-            for message, sender in sim_link.receive():
-                if message.get_type() == "HEARTBEAT":
-                    address = sender
+        address = autopilot_address(sim_link, autopilot)
         start = time.monotonic()
         for _ in range(100):  # 2 s of states
             sim_link.send_to(sim.state_message(), address)
@@ -410,14 +404,7 @@ def test_a_retune_heard_after_a_laws_answer_waits_for_that_instants_step(tmp_pat
         time.sleep(0.03)  # a state every 30 ms of wall time: the rebuild's trial runs meanwhile
 
     try:
-        address = None
-        deadline = time.monotonic() + 30
-        while address is None:  # its heartbeat says where it is
-            assert time.monotonic() < deadline and autopilot.poll() is None, "the autopilot did not start"
-            sim_link.wait_readable(0.5)
-            for message, sender in sim_link.receive():
-                if message.get_type() == "HEARTBEAT":
-                    address = sender
+        address = autopilot_address(sim_link, autopilot)
         with Heartbeats(client):
             instant = 0
             while not armed:  # until the link is healthy and the vehicle arms

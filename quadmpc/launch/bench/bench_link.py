@@ -303,9 +303,8 @@ PAIRS = 5
 """Lockstep flights and bare links measured back to back, in pairs: on a shared machine the bare
 link alone moved from 44 to 270 us a round trip between runs minutes apart, so each ratio is of a
 flight and the bare link around it (the mean of one run just before and one just after), and the
-medians are reported. Five, not three: the pairs
-of one run spread from 0.43 to 0.62 (three runs of 3 pairs each on this VM), and the median of
-three moved with a single slow pair."""
+medians are reported. Five, not three: the pairs of one run spread from 0.43 to 0.62 (three runs
+of 3 pairs each on this VM), and the median of three moved with a single slow pair."""
 
 
 def run(quick: bool = False) -> dict[str, Any]:
